@@ -1,0 +1,1 @@
+"""NudgeSeg perception package."""
