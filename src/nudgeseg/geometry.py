@@ -161,7 +161,9 @@ def image_direction_to_table(
     return w / np.linalg.norm(w)
 
 
-def look_at(eye: ArrayLike, target: ArrayLike, up: ArrayLike = (0.0, 0.0, 1.0)) -> NDArray[np.float64]:
+def look_at(
+    eye: ArrayLike, target: ArrayLike, up: ArrayLike = (0.0, 0.0, 1.0)
+) -> NDArray[np.float64]:
     """Camera-to-world pose (OpenCV axes) of a camera at ``eye`` looking at ``target``."""
     eye = np.asarray(eye, dtype=np.float64)
     z = np.asarray(target, dtype=np.float64) - eye

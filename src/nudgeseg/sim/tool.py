@@ -1,0 +1,169 @@
+"""The nudging probe: a PID controller that servos the tool tip along a push.
+
+The probe is a capsule on three actuated slide joints with gravity compensation. Each
+physics step a PID law (derivative on the measured velocity, so a moving set-point does
+not kick) turns the tip's position error into motor forces, clipped to the force limit.
+A nudge is: transit in free space to above the start point (the tool is placed there:
+no collision is possible up there), descend to the push height, push along the
+direction at the set speed, lift, and leave the view.
+
+Two embodiments share the controller: ``arm`` (stiff and precise) and ``quadrotor``
+(soft, weaker, with a hovering disturbance on the set-point). The quadrotor's camera
+drift is applied by the robot, not here.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from nudgeseg.sim.world import TabletopWorld
+
+
+@dataclass(frozen=True)
+class ToolConfig:
+    """PID gains, speed and limits of the nudging probe."""
+
+    kp: float = 2000.0  # proportional gain, N/m
+    ki: float = 2000.0  # integral gain, N/(m s)
+    kd: float = 80.0  # derivative gain on tip velocity, N s/m
+    force_limit_n: float = 25.0  # per-axis motor force limit, N
+    speed_m_s: float = 0.12  # set-point speed along the push and when descending, m/s
+    push_height_m: float = 0.012  # tip height above the table during the push, m
+    approach_height_m: float = 0.16  # height of free-space transit above the table, m
+    settle_s: float = 0.2  # time to hold at the end of each segment, s
+    hover_amplitude_m: float = 0.0  # set-point disturbance amplitude (hovering), m
+    hover_frequency_hz: float = 1.3  # its dominant frequency, Hz
+    max_descents: int = 6  # tries to find free table space before the push start
+    backoff_m: float = 0.01  # how far to retreat against the push when blocked, m
+
+    def validate(self) -> None:
+        """Raise ValueError naming the first bad value."""
+        for name in ("kp", "kd", "force_limit_n", "speed_m_s", "push_height_m"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"tool {name} must be positive, got {getattr(self, name)}")
+        if self.ki < 0:
+            raise ValueError(f"tool ki must be >= 0, got {self.ki}")
+
+
+EMBODIMENTS: dict[str, ToolConfig] = {
+    "arm": ToolConfig(),
+    "quadrotor": ToolConfig(
+        kp=500.0,
+        ki=300.0,
+        kd=25.0,
+        force_limit_n=4.0,
+        speed_m_s=0.08,
+        hover_amplitude_m=0.004,
+    ),
+}
+
+
+@dataclass(frozen=True)
+class PushResult:
+    """What happened during one push."""
+
+    start: NDArray[np.float64]  # (3,) tip position where the push began, m
+    end: NDArray[np.float64]  # (3,) tip position where the push ended, m
+    contact: bool  # the probe touched an object during the push
+    tracking_rms_m: float  # RMS distance between set-point and tip during the push, m
+    sim_seconds: float  # simulated time the nudge took, s
+
+
+class PIDServo:
+    """Per-axis PID servo of the tool tip towards a moving set-point."""
+
+    def __init__(self, world: TabletopWorld, config: ToolConfig, rng: np.random.Generator):
+        config.validate()
+        self.world, self.config = world, config
+        self._integral = np.zeros(3)
+        self._phase = rng.uniform(0, 2 * np.pi, size=(3, 3))
+        self._freq = config.hover_frequency_hz * rng.uniform(0.6, 1.6, size=(3, 3))
+
+    def reset(self) -> None:
+        """Forget the integral term (after a transit)."""
+        self._integral[:] = 0.0
+
+    def _disturbance(self, t: float) -> NDArray[np.float64]:
+        a = self.config.hover_amplitude_m
+        if a <= 0:
+            return np.zeros(3)
+        return a / 3.0 * np.sin(2 * np.pi * self._freq * t + self._phase).sum(axis=1)
+
+    def track(
+        self, path: NDArray[np.float64], *, watch_contact: bool = False
+    ) -> tuple[float, bool]:
+        """Follow set-points ``path`` (N, 3), one per physics step, then hold the last one
+        for ``settle_s``. Returns the RMS tracking error and whether the tool touched
+        anything."""
+        w, cfg = self.world, self.config
+        dt = w.config.timestep_s
+        hold = int(round(cfg.settle_s / dt))
+        errs = []
+        touched = False
+        targets = np.concatenate([path, np.repeat(path[-1:], hold, axis=0)])
+        for n, target in enumerate(targets):
+            sp = target + self._disturbance(w.time)
+            e = sp - w.tool_tip()
+            self._integral = np.clip(self._integral + e * dt, -0.01, 0.01)
+            f = cfg.kp * e + cfg.ki * self._integral - cfg.kd * w.tool_velocity()
+            w.set_tool_force(np.clip(f, -cfg.force_limit_n, cfg.force_limit_n))
+            w.step()
+            if n < len(path):
+                errs.append(float(np.linalg.norm(target - w.tool_tip())))
+                if watch_contact and not touched:
+                    touched = w.tool_in_contact()
+        w.set_tool_force(np.zeros(3))
+        return (float(np.sqrt(np.mean(np.square(errs)))) if errs else 0.0), touched
+
+
+def _line(
+    a: NDArray[np.float64], b: NDArray[np.float64], speed: float, dt: float
+) -> NDArray[np.float64]:
+    n = max(2, int(np.ceil(np.linalg.norm(b - a) / (speed * dt))))
+    s = np.linspace(0.0, 1.0, n)[:, None]
+    return a + s * (b - a)
+
+
+def nudge(
+    world: TabletopWorld,
+    start_xy: NDArray[np.float64],
+    direction_xy: NDArray[np.float64],
+    distance_m: float,
+    *,
+    config: ToolConfig,
+    rng: np.random.Generator,
+) -> PushResult:
+    """Push from table point ``start_xy`` along unit ``direction_xy`` for ``distance_m``.
+
+    If the probe cannot reach the push height at the start (it lands on an object,
+    because an image point lifted to the table lies behind what it sees), it lifts and
+    retreats against the push direction by ``backoff_m``, up to ``max_descents`` times.
+    """
+    if not (np.isfinite(distance_m) and 0 < distance_m <= 0.3):
+        raise ValueError(f"nudge distance_m must be in (0, 0.3] metres, got {distance_m}")
+    d = np.asarray(direction_xy, dtype=np.float64)[:2]
+    if not np.all(np.isfinite(d)) or np.linalg.norm(d) < 1e-9:
+        raise ValueError(f"nudge direction must be a finite non-zero vector, got {d.tolist()}")
+    d = np.append(d / np.linalg.norm(d), 0.0)
+    cfg, dt = config, world.config.timestep_s
+    servo = PIDServo(world, cfg, rng)
+    t0 = world.time
+    start = np.array([start_xy[0], start_xy[1], cfg.push_height_m])
+    for _ in range(cfg.max_descents):
+        above = start + np.array([0.0, 0.0, cfg.approach_height_m - cfg.push_height_m])
+        world.place_tool(above)
+        servo.reset()
+        servo.track(_line(above, start, cfg.speed_m_s, dt))
+        if abs(world.tool_tip()[2] - cfg.push_height_m) < 0.004:
+            break
+        start = start - cfg.backoff_m * d
+    end_target = start + distance_m * d
+    rms, touched = servo.track(_line(start, end_target, cfg.speed_m_s, dt), watch_contact=True)
+    end = world.tool_tip()
+    lift = end + np.array([0.0, 0.0, cfg.approach_height_m])
+    servo.track(_line(end, lift, 2 * cfg.speed_m_s, dt))
+    world.park_tool()
+    return PushResult(start, end, touched, rms, float(world.time - t0))
