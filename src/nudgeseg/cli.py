@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
 from collections.abc import Sequence
+from pathlib import Path
 
 import numpy as np
 
@@ -123,6 +125,40 @@ def cmd_scene(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_run(args: argparse.Namespace) -> int:
+    """Run one NudgeSeg trial end to end in the simulator and write its outputs."""
+    from nudgeseg.eval.trial import TrialSpec, run_trial
+    from nudgeseg.perception.loop import NudgeSegConfig
+
+    method = NudgeSegConfig()
+    if args.max_nudges is not None:
+        method = dataclasses.replace(method, max_nudges=args.max_nudges)
+    spec = TrialSpec(
+        objects=args.objects,
+        seed=args.seed,
+        robot=args.robot,
+        flow=args.flow,
+        count=args.count,
+        ycb_dir=args.ycb_dir,
+        world=_world_config(args),
+        method=method,
+    )
+    print(
+        f"nudgeseg run: {args.objects} seed {args.seed}, robot {args.robot}, flow {args.flow} "
+        f"-> {args.out}",
+        flush=True,
+    )
+    outcome = run_trial(spec, out=Path(args.out), progress=True)
+    s = outcome.scores
+    print(
+        f"done in {outcome.seconds:.1f} s: {outcome.result.n_nudges} nudges, "
+        f"{s.segments} segments for {s.objects} objects; IoU {s.iou:.3f}, DR50 {s.dr50:.2f}, "
+        f"DR75 {s.dr75:.2f}, IoU_s {s.iou_s:.3f} ({outcome.result.termination})"
+    )
+    print(f"pictures: {args.out}/final.png, {args.out}/run.gif, {args.out}/step_*.png")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of every sub-command."""
     parser = argparse.ArgumentParser(
@@ -143,6 +179,20 @@ def build_parser() -> argparse.ArgumentParser:
         help="camera translation in its own frame, m",
     )
     p.set_defaults(func=cmd_scene)
+
+    for name, hlp in (
+        ("run", "run one NudgeSeg trial in the simulator"),
+        ("demo", "run a trial with the defaults into ./nudgeseg-demo/"),
+    ):
+        p = sub.add_parser(name, help=hlp)
+        _add_scene_args(p)
+        p.add_argument("--flow", default="dis", help="flow backend: dis or oracle")
+        p.add_argument("--max-nudges", type=int, default=None, help="nudge budget")
+        if name == "run":
+            p.add_argument("--out", required=True, help="output folder")
+        else:
+            p.set_defaults(out="nudgeseg-demo", seed=3)
+        p.set_defaults(func=cmd_run)
     return parser
 
 

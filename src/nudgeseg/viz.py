@@ -6,7 +6,7 @@ from collections.abc import Sequence
 
 import cv2
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 
 def flow_to_color(
@@ -50,7 +50,7 @@ def overlay(
     labels: NDArray[np.integer] | None = None,
     *,
     alpha: float = 0.45,
-    arrow: tuple[Sequence[float], Sequence[float]] | None = None,
+    arrow: tuple[ArrayLike, ArrayLike] | None = None,
     arrow_length_px: float = 60.0,
     text: str | None = None,
 ) -> NDArray[np.uint8]:

@@ -400,7 +400,7 @@ OBJECT_SETS: dict[str, ObjectSet] = {
         (5, 8),
         (1, 2),
         _procedural_parts(
-            procedural.clump_mesh, procedural.moss_texture, (0.045, 0.07), "moss", 400.0
+            procedural.clump_mesh, procedural.moss_texture, (0.045, 0.07), "moss", 700.0
         ),
         description="look-alike grass/moss clumps, some pairs glued",
     ),

@@ -138,6 +138,8 @@ def _add_part_geoms(spec: mujoco.MjSpec, body: mujoco.MjsBody, part: ObjectPart,
         mesh.uservert = np.asarray(part.mesh.vertices, dtype=np.float64).ravel().tolist()
         mesh.userface = np.asarray(part.mesh.faces, dtype=np.int32).ravel().tolist()
         mesh.usertexcoord = np.asarray(part.mesh.texcoords, dtype=np.float64).ravel().tolist()
+        # Smooth shading inside facets, sharp creases between them.
+        mesh.usernormal = procedural.vertex_normals(part.mesh).astype(np.float64).ravel().tolist()
     else:
         assert part.mesh_file is not None
         mesh.file = str(part.mesh_file.resolve())

@@ -1,0 +1,290 @@
+"""One NudgeSeg trial in the simulator: the place where perception, robot and ground
+truth meet.
+
+Perception sees only the :class:`~nudgeseg.robot.interface.Robot`; this module also
+holds the robot's oracle, to build the oracle flow variant (named as such) and to score
+the final hypothesis against the ground truth of the final frame.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from nudgeseg import io, viz
+from nudgeseg.eval.metrics import SegmentationScores, score_segmentation
+from nudgeseg.perception.flow import FlowEstimator, FlowResult, make_flow_estimator
+from nudgeseg.perception.loop import (
+    LoopHooks,
+    NudgeSegConfig,
+    NudgeSegResult,
+    StepRecord,
+    run_nudgeseg,
+)
+from nudgeseg.perception.noise import perturb_flow
+from nudgeseg.perception.pile import PileEstimate
+from nudgeseg.robot.interface import Frame
+from nudgeseg.robot.sim_robot import SimOracle, SimRobot
+from nudgeseg.sim.scene import make_world
+from nudgeseg.sim.world import WorldConfig
+
+FLOW_CHOICES = ("dis", "oracle")
+
+
+class NoisyFlow:
+    """Wraps a flow estimator and perturbs its flow as Eqs. (10)-(11) (Table III)."""
+
+    def __init__(
+        self, base: FlowEstimator, *, eps_magnitude_pct: float, eps_angle_deg: float, seed: int
+    ) -> None:
+        self.base = base
+        self.name = f"{base.name}+noise(M{eps_magnitude_pct:g}%,A{eps_angle_deg:g}deg)"
+        self.eps_m, self.eps_a = eps_magnitude_pct, eps_angle_deg
+        self._rng = np.random.default_rng(seed)
+
+    def estimate(self, reference: Frame, moving: Frame) -> FlowResult:
+        """The base flow with uniform magnitude and angle noise."""
+        r = self.base.estimate(reference, moving)
+        noisy = perturb_flow(
+            r.flow, eps_magnitude_pct=self.eps_m, eps_angle_deg=self.eps_a, seed=self._rng
+        )
+        return FlowResult(flow=noisy, uncertainty=r.uncertainty)
+
+
+def make_flow(
+    name: str,
+    oracle: SimOracle,
+    *,
+    eps_magnitude_pct: float = 0.0,
+    eps_angle_deg: float = 0.0,
+    seed: int = 0,
+) -> FlowEstimator:
+    """The flow backend ``name``; ``oracle`` uses the simulator's ground truth."""
+    if name not in FLOW_CHOICES:
+        raise ValueError(f"unknown flow backend {name!r}: choose one of {list(FLOW_CHOICES)}")
+    base = (
+        make_flow_estimator("oracle", lookup=oracle.flow)
+        if name == "oracle"
+        else make_flow_estimator(name)
+    )
+    if eps_magnitude_pct or eps_angle_deg:
+        return NoisyFlow(
+            base, eps_magnitude_pct=eps_magnitude_pct, eps_angle_deg=eps_angle_deg, seed=seed
+        )
+    return base
+
+
+@dataclass(frozen=True)
+class TrialSpec:
+    """Everything that fixes one trial."""
+
+    objects: str = "rocks"  # object set name or folder
+    seed: int = 0  # scene seed (object choice, count, pile) and robot noise
+    robot: str = "arm"  # embodiment
+    flow: str = "dis"  # flow backend
+    count: int | None = None  # objects per scene; drawn from the set's range if None
+    ycb_dir: str | None = None  # folder of the YCB sets
+    world: WorldConfig = field(default_factory=WorldConfig)
+    method: NudgeSegConfig = field(default_factory=NudgeSegConfig)
+    eps_magnitude_pct: float = 0.0  # ε_M of Eq. (10)
+    eps_angle_deg: float = 0.0  # ε_A of Eq. (11)
+
+
+@dataclass
+class TrialOutcome:
+    """A finished trial: the method's result, the ground truth and the scores."""
+
+    spec: TrialSpec
+    result: NudgeSegResult
+    gt_labels: NDArray[np.uint16]
+    scores: SegmentationScores
+    pile_iou: float
+    seconds: float
+    scene_faults: list[str]
+    instances: list[str]
+    glued: list[bool]
+    oracle: SimOracle  # ground truth of every frame the trial took (evaluation only)
+
+    def summary(self) -> dict[str, Any]:
+        """The ``result.json`` record."""
+        s = self.scores
+        return {
+            "objects_set": self.spec.objects,
+            "seed": self.spec.seed,
+            "robot": self.spec.robot,
+            "flow": self.spec.flow,
+            "iou": s.iou,
+            "dr50": s.dr50,
+            "dr75": s.dr75,
+            "iou_s": s.iou_s,
+            "nudges": self.result.n_nudges,
+            "objects": s.objects,
+            "segments": s.segments,
+            "pile_iou": self.pile_iou,
+            "termination": self.result.termination,
+            "seconds": self.seconds,
+            "metrics": s.to_dict(),
+            "instances": self.instances,
+            "glued": self.glued,
+            "scene_faults_retried": self.scene_faults,
+        }
+
+
+def _pile_iou(pile: PileEstimate | None, gt: NDArray[np.uint16]) -> float:
+    if pile is None:
+        return 0.0
+    fg = gt > 0
+    inter = np.count_nonzero(pile.hull & fg)
+    union = np.count_nonzero(pile.hull | fg)
+    return float(inter / union) if union else 0.0
+
+
+class _Recorder:
+    """Loop hooks that keep what the pictures need."""
+
+    def __init__(self) -> None:
+        self.active: tuple[Frame, Frame, FlowResult, PileEstimate] | None = None
+        self.steps: list[tuple[StepRecord, Frame, Frame, NDArray[np.uint16]]] = []
+        self.t_last = time.perf_counter()
+
+    def on_active(self, f0: Frame, f1: Frame, flow: FlowResult, pile: PileEstimate) -> None:
+        self.active = (f0, f1, flow, pile)
+
+    def on_step(
+        self,
+        rec: StepRecord,
+        before: Frame,
+        after: Frame,
+        flow: FlowResult,
+        labels: NDArray[np.uint16],
+    ) -> None:
+        self.steps.append((rec, before, after, labels.copy()))
+
+
+def run_trial(
+    spec: TrialSpec, *, out: str | Path | None = None, progress: bool = False
+) -> TrialOutcome:
+    """Build the scene, run NudgeSeg through the simulated robot, score the result.
+
+    With ``out`` the trial's files (labels, result, steps, pictures, animation) are
+    written there.
+    """
+    t0 = time.perf_counter()
+    world_cfg = spec.world
+    world, faults = make_world(
+        spec.objects, spec.seed, count=spec.count, ycb_dir=spec.ycb_dir, config=world_cfg
+    )
+    try:
+        robot = SimRobot(world, spec.robot, seed=spec.seed)
+        flow = make_flow(
+            spec.flow,
+            robot.oracle,
+            eps_magnitude_pct=spec.eps_magnitude_pct,
+            eps_angle_deg=spec.eps_angle_deg,
+            seed=spec.seed,
+        )
+        rec = _Recorder()
+
+        def on_step(
+            r: StepRecord, b: Frame, a: Frame, f: FlowResult, lab: NDArray[np.uint16]
+        ) -> None:
+            rec.on_step(r, b, a, f, lab)
+            if progress:
+                print(
+                    f"  step {r.index:2d} {r.kind:12s} segments {r.n_segments:2d} "
+                    f"conv {r.convergence:5.2f}  {r.timings.total_s:5.2f} s",
+                    flush=True,
+                )
+
+        hooks = LoopHooks(on_active=rec.on_active, on_step=on_step)
+        result = run_nudgeseg(robot, flow, config=spec.method, seed=spec.seed, hooks=hooks)
+        gt = robot.oracle.labels(result.frame.index)
+        scores = score_segmentation(result.labels, gt)
+        pile_gt = robot.oracle.labels(rec.active[0].index) if rec.active else gt
+        outcome = TrialOutcome(
+            spec=spec,
+            result=result,
+            gt_labels=gt,
+            scores=scores,
+            pile_iou=_pile_iou(result.pile, pile_gt),
+            seconds=time.perf_counter() - t0,
+            scene_faults=faults,
+            instances=[g.name for g in world.groups],
+            glued=[g.glued for g in world.groups],
+            oracle=robot.oracle,
+        )
+        if out is not None:
+            write_trial(outcome, rec, Path(out))
+        return outcome
+    finally:
+        world.close()
+
+
+def _step_json(r: StepRecord) -> dict[str, Any]:
+    d = dataclasses.asdict(r)
+    d["timings"] = dataclasses.asdict(r.timings) | {
+        "total_s": r.timings.total_s,
+        "perception_s": r.timings.perception_s,
+    }
+    return io.to_jsonable(d)
+
+
+def write_trial(outcome: TrialOutcome, rec: _Recorder, out: Path) -> None:
+    """Write labels, ground truth, result/steps JSON and the pictures of a trial."""
+    import imageio.v3 as iio
+
+    out = io.ensure_dir(out)
+    res = outcome.result
+    io.write_png(out / "labels.png", res.labels)
+    io.write_png(out / "gt_labels.png", outcome.gt_labels)
+    io.write_json(out / "result.json", outcome.summary())
+    io.write_json(out / "steps.json", [_step_json(r) for r in res.steps])
+    frames_gif = []
+    if rec.active is not None:
+        f0, f1, fl, pile = rec.active
+        rho = viz.colormap(fl.uncertainty)
+        hull = viz.overlay(
+            f0.image,
+            pile.hull.astype(np.uint16),
+            alpha=0.25,
+            arrow=(pile.first_point, pile.first_direction),
+            text="pile hull + N1",
+        )
+        io.write_png(out / "active_uncertainty.png", rho)
+        io.write_png(
+            out / "active_step.png",
+            viz.contact_sheet(
+                [f0.image, f1.image, rho, viz.labels_to_color(pile.blobs), hull],
+                [
+                    "frame before camera move",
+                    "after camera move",
+                    "uncertainty rho",
+                    "blobs O_k",
+                    "pile hull and first nudge",
+                ],
+            ),
+        )
+        frames_gif.append(hull)
+    for rec_step, before, after, labels in rec.steps:
+        caption = f"step {rec_step.index} {rec_step.kind}: {rec_step.n_segments} segments"
+        shown_before = viz.overlay(
+            before.image, None, arrow=(rec_step.point_px, rec_step.direction_px), text="nudge"
+        )
+        shown_after = viz.overlay(after.image, labels, text=caption)
+        io.write_png(
+            out / f"step_{rec_step.index:02d}.png", np.concatenate([shown_before, shown_after], 1)
+        )
+        frames_gif.append(shown_before)
+        frames_gif.append(shown_after)
+    final = viz.overlay(res.frame.image, res.labels, text="final segmentation")
+    truth = viz.overlay(res.frame.image, outcome.gt_labels, text="ground truth")
+    io.write_png(out / "final.png", np.concatenate([final, truth], 1))
+    frames_gif.append(final)
+    small = [f[::2, ::2] for f in frames_gif]
+    iio.imwrite(out / "run.gif", np.stack(small), duration=700, loop=0)

@@ -1,0 +1,826 @@
+"""Segment what a nudge moved by clustering optical flow (Sec. II-B, Eqs. 2-4).
+
+Stages, each usable on its own:
+
+1. :func:`compensate_camera_motion` removes the camera's own motion. The table is a
+   plane, so between two frames its image moves by a homography; the residual flow is
+   the motion of the objects relative to the table.
+2. :func:`motion_mask` decides which pixels moved. Dense flow is smooth across motion
+   boundaries, so a pushed object's flow bleeds onto a halo of static table around it;
+   the two images themselves say where the boundary is (see the function).
+3. :func:`cluster_flow` runs DBSCAN on the moving pixels with exactly the paper's three
+   pairwise criteria, on a subsampled grid, and brings the labels back to full
+   resolution.
+4. :func:`refine_segments` moves each segment's edge onto the object's edge by letting
+   the segment's rigid motion and the table's motion compete for the pixels near it.
+
+:func:`segment_motion` chains them. Labels are uint16, 0 = background (static or
+unclustered), 1..K = segments ordered by decreasing area; DBSCAN's -1 noise never leaves
+this module.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import scipy.ndimage as ndi
+import scipy.sparse as sp
+from numpy.typing import NDArray
+from sklearn.cluster import DBSCAN
+
+from nudgeseg.perception.checks import check_flow, check_image, check_labels, check_mask
+from nudgeseg.perception.flow import warp_by_flow
+
+__all__ = [
+    "ClusterConfig",
+    "MotionSegmentation",
+    "compensate_camera_motion",
+    "homography_flow",
+    "motion_mask",
+    "neighbour_graph",
+    "cluster_flow",
+    "refine_segments",
+    "segment_motion",
+]
+
+
+@dataclass(frozen=True)
+class ClusterConfig:
+    """Settings of flow clustering (Sec. II-B). Pixel units are full-resolution pixels."""
+
+    tau_d: float = 8.5  # τ_d, Eq. (2): points closer than this are neighbours, pixels
+    tau_m: float = 1.0  # τ_M, Eq. (3): max flow-magnitude difference of neighbours, pixels
+    tau_a: float = 0.35  # τ_A, Eq. (4): max circular flow-angle difference of neighbours, rad
+    min_samples: int = 8  # DBSCAN core-point neighbourhood size, the point itself included
+    grid_step: int = 4  # subsampling stride of the clustered grid, pixels
+    min_motion_px: float = 1.0  # residual flow magnitude below which a pixel is static, pixels
+    min_segment_area: int = 200  # smallest segment kept at full resolution, pixels
+    compensate_camera: bool = True  # remove the table-plane homography before clustering
+    homography_step: int = 12  # stride of the flow correspondences fed to RANSAC, pixels
+    ransac_threshold_px: float = 1.0  # RANSAC reprojection threshold for the homography, pixels
+    min_inlier_fraction: float = 0.3  # below this, the homography is rejected (identity used)
+    identity_tol_px: float = 0.05  # a homography moving no image corner further is the identity
+    halo_removal: bool = True  # photometric tests that keep masks on the objects' edges
+    patch_px: int = 7  # side of the box over which photometric errors are averaged, pixels
+    photometric_ratio: float = 1.5  # evidence iff e_background > ratio * e_motion + margin
+    photometric_margin: float = 3.0  # grey levels of slack for sensor and interpolation noise
+    # A motion explains a pixel only if its error is also below inlier_factor times the
+    # median error of the pixels it explains (its own noise level), see _window_evidence.
+    inlier_factor: float = 2.0
+    open_px: int = 3  # opening of the motion masks against isolated pixels, pixels (0 = off)
+    fill_holes: bool = True  # fill holes of the motion masks (untextured object interiors)
+    refine_band_px: int = 12  # how far refinement may move a segment's edge, pixels (0 = off)
+    texture_floor: float = 4.0  # both errors below this = no photometric evidence, grey levels
+
+    def __post_init__(self) -> None:
+        if not self.grid_step >= 1:
+            raise ValueError(f"grid_step must be >= 1, got {self.grid_step}")
+        if not self.tau_d > self.grid_step:
+            raise ValueError(
+                f"tau_d must exceed grid_step so grid points have neighbours, got "
+                f"tau_d={self.tau_d}, grid_step={self.grid_step}"
+            )
+        for name in (
+            "tau_m",
+            "tau_a",
+            "min_motion_px",
+            "photometric_margin",
+            "texture_floor",
+            "identity_tol_px",
+        ):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        for name in ("min_samples", "homography_step"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("min_segment_area", "open_px", "refine_band_px"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if not self.ransac_threshold_px > 0:
+            raise ValueError(f"ransac_threshold_px must be > 0, got {self.ransac_threshold_px}")
+        if not 0 <= self.min_inlier_fraction <= 1:
+            raise ValueError(
+                f"min_inlier_fraction must be in [0, 1], got {self.min_inlier_fraction}"
+            )
+        if self.patch_px < 1 or self.patch_px % 2 == 0:
+            raise ValueError(f"patch_px must be a positive odd integer, got {self.patch_px}")
+        if not self.photometric_ratio >= 1:
+            raise ValueError(f"photometric_ratio must be >= 1, got {self.photometric_ratio}")
+        if not self.inlier_factor >= 1:
+            raise ValueError(f"inlier_factor must be >= 1, got {self.inlier_factor}")
+
+
+@dataclass(frozen=True)
+class MotionSegmentation:
+    """What one nudge moved, in the reference frame's pixels."""
+
+    labels: NDArray[np.uint16]  # (H, W) 0 = background, 1..K segments by decreasing area
+    moving: NDArray[np.bool_]  # (H, W) pixel-level motion mask that seeded the clustering
+    residual_flow: NDArray[np.float32]  # (H, W, 2) flow minus the table homography's, pixels
+    homography: NDArray[np.float64]  # (3, 3) table-plane homography reference -> moving
+
+
+# --------------------------------------------------------------------------- camera motion
+
+
+@functools.lru_cache(maxsize=4)
+def _pixel_points(h: int, w: int) -> NDArray[np.float32]:
+    """Read-only (H, W, 2) float32 array of pixel coordinates (u, v)."""
+    xs, ys = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    pts = np.dstack([xs, ys])
+    pts.setflags(write=False)
+    return pts
+
+
+def homography_flow(homography: NDArray[np.float64], shape: tuple[int, int]) -> NDArray[np.float32]:
+    """Flow induced by a homography: ``H x - x`` for every pixel ``x``.
+
+    Parameters
+    ----------
+    homography : (3, 3) mapping reference pixels (u, v, 1) to moving-frame pixels.
+    shape : (H, W) of the flow to return.
+
+    Returns
+    -------
+    (H, W, 2) float32 flow, pixels.
+    """
+    pts = _pixel_points(*shape)
+    moved = cv2.perspectiveTransform(pts, np.asarray(homography, dtype=np.float64))
+    return np.subtract(moved, pts, dtype=np.float32)
+
+
+def _is_identity(homography: NDArray[np.float64], shape: tuple[int, int], tol: float) -> bool:
+    """Whether ``homography`` moves every image corner by at most ``tol`` pixels."""
+    h, w = shape
+    corners = np.array([[[0, 0]], [[w - 1, 0]], [[0, h - 1]], [[w - 1, h - 1]]], np.float64)
+    moved = cv2.perspectiveTransform(corners, homography)
+    return bool(np.abs(moved - corners).max() <= tol)
+
+
+def _fit_table_homography(
+    flow: NDArray[np.float32],
+    valid: NDArray[np.bool_] | None,
+    step: int,
+    ransac_threshold_px: float,
+    min_inlier_fraction: float,
+) -> NDArray[np.float64]:
+    h, w = flow.shape[:2]
+    off = step // 2
+    ys, xs = np.mgrid[off:h:step, off:w:step]
+    if valid is not None:
+        keep = valid[ys, xs]
+        ys, xs = ys[keep], xs[keep]
+    else:
+        ys, xs = ys.ravel(), xs.ravel()
+    if len(xs) < 8:
+        return np.eye(3)
+    src = np.stack([xs, ys], axis=1).astype(np.float32)
+    dst = src + flow[ys, xs]
+    fitted, inliers = cv2.findHomography(
+        src, dst, cv2.RANSAC, ransac_threshold_px, maxIters=2000, confidence=0.995
+    )
+    if fitted is None or inliers is None or not np.all(np.isfinite(fitted)):
+        return np.eye(3)
+    if inliers.mean() < min_inlier_fraction or abs(fitted[2, 2]) < 1e-12:
+        return np.eye(3)
+    return np.asarray(fitted / fitted[2, 2], dtype=np.float64)
+
+
+def compensate_camera_motion(
+    flow: NDArray[np.float32],
+    *,
+    valid: NDArray[np.bool_] | None = None,
+    step: int = 12,
+    ransac_threshold_px: float = 1.0,
+    min_inlier_fraction: float = 0.3,
+    identity_tol_px: float = 0.05,
+) -> tuple[NDArray[np.float32], NDArray[np.float64]]:
+    """Subtract the table plane's homography from a flow field.
+
+    The table is planar (Sec. I-A), so while the camera drifts the table's image moves by
+    a homography ``H``. ``H`` is fitted by RANSAC (``cv2.findHomography``) to the
+    correspondences ``x -> x + flow(x)`` on a grid of stride ``step``; the table is the
+    dominant plane in view, so its motion wins the consensus and moving objects are
+    outliers. When the camera is still, the table's flow is zero and ``H`` is the
+    identity up to noise; a fit that moves no image corner by more than
+    ``identity_tol_px`` is snapped to the identity, so object-motion flow passes
+    unchanged.
+
+    Parameters
+    ----------
+    flow : (H, W, 2) float32, (dx, dy) pixels, reference -> moving.
+    valid : optional (H, W) bool; only these pixels are used for the fit.
+    step : grid stride of the correspondences, pixels.
+    ransac_threshold_px : RANSAC inlier threshold, pixels.
+    min_inlier_fraction : if fewer correspondences than this fraction are inliers, no
+        plane dominates and the identity is used (nothing is subtracted).
+    identity_tol_px : snapping tolerance, pixels.
+
+    Returns
+    -------
+    residual_flow : (H, W, 2) float32, ``flow - (H x - x)``, pixels.
+    homography : (3, 3) float64 ``H`` mapping reference pixels (u, v, 1) to moving ones.
+    """
+    flow = check_flow("flow", flow)
+    if valid is not None:
+        valid = check_mask("valid", valid, flow.shape[:2])
+    if step < 1:
+        raise ValueError(f"step must be >= 1, got {step}")
+    homography = _fit_table_homography(flow, valid, step, ransac_threshold_px, min_inlier_fraction)
+    if _is_identity(homography, flow.shape[:2], identity_tol_px):
+        return flow.copy(), np.eye(3)
+    return flow - homography_flow(homography, flow.shape[:2]), homography
+
+
+# --------------------------------------------------------------------------- photometry
+
+
+def _abs_error(warped: NDArray[np.uint8], reference: NDArray[np.uint8]) -> NDArray[np.uint8]:
+    return np.asarray(cv2.absdiff(warped, reference), dtype=np.uint8)
+
+
+def _box(err: NDArray[np.uint8], size: int) -> NDArray[np.float32]:
+    out = cv2.boxFilter(err, cv2.CV_32F, (size, size), borderType=cv2.BORDER_REFLECT)
+    return np.asarray(out, dtype=np.float32)
+
+
+def _window_evidence(
+    err_bg: NDArray[np.uint8],
+    err_k: NDArray[np.uint8],
+    e_bg: NDArray[np.float32],
+    e_k: NDArray[np.float32],
+    config: ClusterConfig,
+) -> NDArray[np.bool_]:
+    """Pixels with clear photometric evidence for a motion hypothesis over the table's.
+
+    ``err_*`` are per-pixel absolute errors (grey levels) of the background and the
+    motion hypothesis, ``e_*`` their box averages over ``patch_px``. A window passes if
+    ``e_bg > photometric_ratio * e_k + photometric_margin`` (the motion explains it much
+    better) and ``e_k`` is below ``inlier_factor`` times the median ``e_k`` of passing
+    windows: where both hypotheses are wrong (table that the object covers in frame j)
+    the ratio test can pass by chance, but a right hypothesis also has a small error.
+
+    A window centred near the object's edge straddles it and mixes both hypotheses'
+    errors, so its test fails; a pixel is therefore accepted when *any* window containing
+    it passes (a dilation of the window decisions by the window radius, as in
+    shiftable-window stereo), unless its own error contradicts the hypothesis by more
+    than the margin. That veto stops the dilation on the table just outside the edge.
+    """
+    passes = e_bg > config.photometric_ratio * e_k + config.photometric_margin
+    sub = passes[::2, ::2]
+    if sub.any():
+        level = max(
+            config.photometric_margin,
+            config.inlier_factor * float(np.median(e_k[::2, ::2][sub])),
+        )
+        passes &= e_k < level
+    accepted = passes.view(np.uint8)
+    if config.patch_px > 1:
+        square = np.ones((config.patch_px, config.patch_px), np.uint8)
+        accepted = np.asarray(cv2.dilate(accepted, square), dtype=np.uint8)
+    margin = int(np.ceil(config.photometric_margin))
+    veto = err_k > cv2.add(err_bg, np.full_like(err_bg, min(margin, 255)))
+    return accepted.astype(bool) & ~veto
+
+
+def _fill_holes(mask: NDArray[np.uint8]) -> NDArray[np.uint8]:
+    """Fill the holes of a 0/1 uint8 mask: background not connected to the image border."""
+    h, w = mask.shape
+    padded = np.zeros((h + 2, w + 2), np.uint8)
+    padded[1:-1, 1:-1] = mask
+    cv2.floodFill(padded, None, (0, 0), 2)
+    return (padded[1:-1, 1:-1] != 2).view(np.uint8)
+
+
+def _open(mask: NDArray[np.uint8], size: int) -> NDArray[np.uint8]:
+    if size <= 1:
+        return mask
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (size, size))
+    return np.asarray(cv2.morphologyEx(mask, cv2.MORPH_OPEN, kernel), dtype=np.uint8)
+
+
+def _target_inside(flow: NDArray[np.float32]) -> NDArray[np.bool_]:
+    """Whether ``x + flow(x)`` lies inside the image, for every pixel."""
+    h, w = flow.shape[:2]
+    inside = np.ones((h, w), bool)
+    # Pixels farther from the border than the largest displacement always land inside,
+    # so only border strips of that width need the test.
+    reach = int(np.ceil(float(np.abs(flow).max()))) + 1
+    if 2 * reach >= min(h, w):
+        pts = _pixel_points(h, w) + flow
+        return _inside(pts, h, w)
+    pts = _pixel_points(h, w)
+    for sl in (
+        np.s_[:reach, :],
+        np.s_[h - reach :, :],
+        np.s_[reach : h - reach, :reach],
+        np.s_[reach : h - reach, w - reach :],
+    ):
+        inside[sl] = _inside(pts[sl] + flow[sl], h, w)
+    return inside
+
+
+def _inside(points: NDArray[np.float32], h: int, w: int) -> NDArray[np.bool_]:
+    u, v = points[..., 0], points[..., 1]
+    return (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1)
+
+
+def _magnitude_at_least(flow: NDArray[np.float32], threshold: float) -> NDArray[np.bool_]:
+    return cv2.magnitude(flow[..., 0], flow[..., 1]) >= threshold
+
+
+def _background_error(
+    ref: NDArray[np.uint8],
+    mov: NDArray[np.uint8],
+    background_flow: NDArray[np.float32] | None,
+    patch_px: int,
+) -> tuple[NDArray[np.uint8], NDArray[np.float32]]:
+    """Per-pixel and box-averaged error of the table's motion hypothesis."""
+    warped = mov if background_flow is None else warp_by_flow(mov, background_flow)
+    err = _abs_error(warped, ref)
+    return err, _box(err, patch_px)
+
+
+def _motion_mask(
+    ref: NDArray[np.uint8],
+    mov: NDArray[np.uint8],
+    flow: NDArray[np.float32],
+    residual: NDArray[np.float32],
+    background: tuple[NDArray[np.uint8], NDArray[np.float32]] | None,
+    valid: NDArray[np.bool_] | None,
+    config: ClusterConfig,
+) -> NDArray[np.bool_]:
+    moving = _magnitude_at_least(residual, config.min_motion_px)
+    moving &= _target_inside(flow)
+    if config.halo_removal and background is not None:
+        err_bg, e_bg = background
+        err_flow = _abs_error(warp_by_flow(mov, flow), ref)
+        evidence = _window_evidence(err_bg, err_flow, e_bg, _box(err_flow, config.patch_px), config)
+        m = _open(evidence.view(np.uint8), config.open_px)
+        if config.fill_holes:
+            m = _fill_holes(m)
+        moving &= m.view(bool)
+    if valid is not None:
+        moving &= valid
+    return moving
+
+
+def motion_mask(
+    reference_image: NDArray[np.uint8],
+    moving_image: NDArray[np.uint8],
+    flow: NDArray[np.float32],
+    *,
+    background_flow: NDArray[np.float32] | None = None,
+    valid: NDArray[np.bool_] | None = None,
+    config: ClusterConfig = ClusterConfig(),
+) -> NDArray[np.bool_]:
+    """Pixels of the reference frame that moved relative to the table.
+
+    A pixel is moving if all hold:
+
+    - its residual motion ``|| flow - background_flow ||`` is at least ``min_motion_px``;
+    - ``x + flow(x)`` lies inside the moving image (otherwise nothing can be checked);
+    - with ``halo_removal``: the flow explains the two images clearly better than the
+      table's motion does. With per-pixel errors ``|I_j(x + f_bg(x)) - I_i(x)|``
+      (``f_bg`` = the table's flow, zero for a still camera) and
+      ``|I_j(x + f(x)) - I_i(x)|``, averaged over ``patch_px`` windows, the test of
+      :func:`_window_evidence` must pass.
+
+    Why the photometric test removes the halo: on the table just outside a pushed object
+    the dense flow is smeared towards the object's motion, but the table did not move,
+    so the table hypothesis has noise-level error there and the test fails. Table that
+    the object covers in frame j has no correspondence, so neither hypothesis explains
+    it and the test fails too. On the textured object the table hypothesis is wrong and
+    the flow right. Untextured object interiors (both errors at noise level) are
+    recovered by filling the holes of the mask (``fill_holes``), which needs the object's
+    textured rim to move. A small opening (``open_px``) removes isolated pixels where
+    texture repeats by chance. Where DIS smears the flow inside the object's rim, this
+    mask is too small; :func:`refine_segments` recovers the rim.
+
+    Parameters
+    ----------
+    reference_image : (H, W) uint8, frame i.
+    moving_image : (H, W) uint8, frame j.
+    flow : (H, W, 2) float32 flow i -> j, pixels.
+    background_flow : optional (H, W, 2) float32 flow of the table (e.g. from
+        :func:`homography_flow`); zero if omitted.
+    valid : optional (H, W) bool of pixels allowed to be moving (e.g. rho below a bound).
+    config : thresholds; see :class:`ClusterConfig`.
+
+    Returns
+    -------
+    (H, W) bool mask in the reference frame.
+    """
+    ref = check_image("reference_image", reference_image)
+    mov = check_image("moving_image", moving_image, ref.shape)
+    flow = check_flow("flow", flow, ref.shape)
+    if background_flow is not None:
+        background_flow = check_flow("background_flow", background_flow, ref.shape)
+        residual = flow - background_flow
+    else:
+        residual = flow
+    if valid is not None:
+        valid = check_mask("valid", valid, ref.shape)
+    background = (
+        _background_error(ref, mov, background_flow, config.patch_px)
+        if config.halo_removal
+        else None
+    )
+    return _motion_mask(ref, mov, flow, residual, background, valid, config)
+
+
+# --------------------------------------------------------------------------- clustering
+
+
+def neighbour_graph(
+    rows: NDArray[np.integer],
+    cols: NDArray[np.integer],
+    magnitude: NDArray[np.floating],
+    angle: NDArray[np.floating],
+    *,
+    step: int,
+    config: ClusterConfig = ClusterConfig(),
+) -> sp.csr_matrix:
+    """Sparse graph of the point pairs that satisfy Eqs. (2)-(4) together.
+
+    Points lie on a lattice of stride ``step`` (pixel ``(step * col + o, step * row + o)``),
+    so the radius graph of Eq. (2) is enumerated exactly by lattice offsets
+    ``(dr, dc)`` with ``step * hypot(dr, dc) < tau_d`` instead of a KD-tree query
+    (``radius_neighbors_graph`` gives the same edges, slower). Each candidate edge is
+    kept only if ``|M_X - M_Y| < tau_m`` (Eq. 3) and ``min(|dA|, 2 pi - |dA|) <= tau_a``
+    (Eq. 4). This is the conjunction of the three criteria, not a scaled Euclidean
+    distance in ``[x, M, A]``.
+
+    Parameters
+    ----------
+    rows, cols : (N,) lattice indices of the points; (row, col) pairs must be distinct.
+    magnitude : (N,) flow magnitude M, pixels.
+    angle : (N,) flow angle A = atan2(dy, dx), radians.
+    step : lattice stride, pixels.
+    config : the thresholds tau_d, tau_m, tau_a.
+
+    Returns
+    -------
+    (N, N) symmetric CSR matrix of pixel distances. Entry (p, q), p != q, is stored iff
+    p and q are neighbours and holds their distance in ``(0, tau_d)``; every diagonal
+    entry (p, p) is stored as an explicit 0, since DBSCAN counts a point as its own
+    neighbour. Each row is sorted by value, as scikit-learn wants precomputed graphs.
+    """
+    rows = np.asarray(rows, dtype=np.int64)
+    cols = np.asarray(cols, dtype=np.int64)
+    magnitude = np.asarray(magnitude, dtype=np.float64)
+    angle = np.asarray(angle, dtype=np.float64)
+    n = rows.size
+    if not (cols.size == n and magnitude.size == n and angle.size == n):
+        raise ValueError(
+            "rows, cols, magnitude and angle must have the same length, got "
+            f"{rows.size}, {cols.size}, {magnitude.size}, {angle.size}"
+        )
+    if n == 0:
+        return sp.csr_matrix((0, 0), dtype=np.float64)
+    r0, c0 = rows.min(), cols.min()
+    gh, gw = int(rows.max() - r0 + 1), int(cols.max() - c0 + 1)
+    index = np.full((gh, gw), -1, np.int64)
+    index[rows - r0, cols - c0] = np.arange(n)
+    if np.count_nonzero(index >= 0) != n:
+        raise ValueError("rows and cols must not repeat a lattice point")
+
+    reach = int(np.ceil(config.tau_d / step))
+    src_parts = [np.arange(n)]
+    dst_parts = [np.arange(n)]
+    dist_parts = [np.zeros(n)]
+    for dr in range(0, reach + 1):
+        for dc in range(-reach, reach + 1):
+            # Half the offsets suffice: the other half are the same edges reversed.
+            if (dr == 0 and dc <= 0) or dr >= gh or abs(dc) >= gw:
+                continue
+            dist = step * float(np.hypot(dr, dc))
+            if not dist < config.tau_d:  # Eq. (2), strict
+                continue
+            a = index[: gh - dr, max(0, -dc) : gw - max(0, dc)]
+            b = index[dr:, max(0, dc) : gw - max(0, -dc)]
+            both = (a >= 0) & (b >= 0)
+            pa, pb = a[both], b[both]
+            dm = np.abs(magnitude[pa] - magnitude[pb])
+            da = np.abs(angle[pa] - angle[pb]) % (2 * np.pi)
+            da = np.minimum(da, 2 * np.pi - da)
+            ok = (dm < config.tau_m) & (da <= config.tau_a)  # Eqs. (3) and (4)
+            src_parts += [pa[ok], pb[ok]]
+            dst_parts += [pb[ok], pa[ok]]
+            dist_parts += [np.full(2 * int(ok.sum()), dist)]
+    src = np.concatenate(src_parts)
+    dst = np.concatenate(dst_parts)
+    dist_all = np.concatenate(dist_parts)
+    order = np.lexsort((dist_all, src))
+    indptr = np.zeros(n + 1, np.int64)
+    np.cumsum(np.bincount(src, minlength=n), out=indptr[1:])
+    return sp.csr_matrix((dist_all[order], dst[order], indptr), shape=(n, n))
+
+
+def _dbscan_on_graph(graph: sp.csr_matrix, config: ClusterConfig) -> NDArray[np.intp]:
+    """DBSCAN labels (-1 = noise) of the points of a :func:`neighbour_graph`."""
+    if graph.shape[0] == 0:
+        return np.zeros(0, np.intp)
+    # With a sparse precomputed matrix, DBSCAN counts exactly the stored entries whose
+    # value is <= eps as neighbours, explicit zeros included. All stored distances are
+    # < tau_d, so eps = tau_d admits every edge that passed Eqs. (2)-(4) and no other;
+    # absent pairs are never neighbours however close they are.
+    db = DBSCAN(eps=config.tau_d, min_samples=config.min_samples, metric="precomputed")
+    return np.asarray(db.fit(graph).labels_)
+
+
+def _relabel_by_area(labels: NDArray[np.uint16], min_area: int) -> NDArray[np.uint16]:
+    """Drop labels smaller than ``min_area`` and renumber the rest 1..K by decreasing area."""
+    top = int(labels.max())
+    if top == 0:
+        return labels
+    counts = cv2.calcHist([labels], [0], None, [top + 1], [0, top + 1]).ravel().astype(np.int64)
+    counts[0] = 0
+    order = np.argsort(-counts, kind="stable")
+    order = order[counts[order] >= max(min_area, 1)]
+    lut = np.zeros(top + 1, np.uint16)
+    lut[order] = np.arange(1, order.size + 1, dtype=np.uint16)
+    if np.array_equal(lut, np.arange(top + 1)):
+        return labels
+    return np.take(lut, labels)
+
+
+def _cluster_moving(
+    flow: NDArray[np.float32], moving: NDArray[np.bool_], config: ClusterConfig
+) -> NDArray[np.uint16]:
+    """Cluster the ``moving`` pixels of ``flow`` on the grid and label them at full res."""
+    h, w = moving.shape
+    s = config.grid_step
+    off = s // 2
+    grid_moving = moving[off::s, off::s]
+    gh, gw = grid_moving.shape
+    rows, cols = np.nonzero(grid_moving)
+    if rows.size == 0:
+        return np.zeros((h, w), np.uint16)
+    f = flow[off + s * rows, off + s * cols].astype(np.float64)
+    magnitude = np.hypot(f[:, 0], f[:, 1])
+    angle = np.arctan2(f[:, 1], f[:, 0])
+    graph = neighbour_graph(rows, cols, magnitude, angle, step=s, config=config)
+    point_labels = _dbscan_on_graph(graph, config)
+    if point_labels.max(initial=-1) + 1 > np.iinfo(np.uint16).max:
+        raise ValueError(f"{point_labels.max() + 1} clusters do not fit uint16 labels")
+
+    grid = np.zeros((gh, gw), np.uint16)
+    grid[rows, cols] = (point_labels + 1).astype(np.uint16)  # noise (-1) becomes 0
+    # Each grid point stands for the s x s block that contains it. Blocks at a
+    # segment's rim whose own sample was noise or static borrow a neighbouring block's
+    # label; the product with the full-resolution mask keeps labels on moving pixels.
+    grown = cv2.dilate(grid, np.ones((3, 3), np.uint8))
+    grid = np.where(grid > 0, grid, grown)
+    full = np.asarray(
+        cv2.resize(grid, (gw * s, gh * s), interpolation=cv2.INTER_NEAREST), dtype=np.uint16
+    )
+    if full.shape != (h, w):
+        pad = ((0, max(0, h - full.shape[0])), (0, max(0, w - full.shape[1])))
+        full = np.pad(full, pad, mode="edge")[:h, :w]
+    full = full * moving
+    return _relabel_by_area(full, config.min_segment_area)
+
+
+def cluster_flow(
+    flow: NDArray[np.float32],
+    *,
+    valid: NDArray[np.bool_] | None = None,
+    config: ClusterConfig = ClusterConfig(),
+) -> NDArray[np.uint16]:
+    """Segment a flow field into rigidly moving parts with DBSCAN (Sec. II-B).
+
+    Pixels whose (camera-compensated, if ``config.compensate_camera``) flow magnitude is
+    below ``min_motion_px``, or outside ``valid``, are static and never become segments.
+    The remaining pixels are sampled every ``grid_step`` pixels; each sample is a point
+    ``[x, M, A]`` and two points are neighbours iff Eqs. (2)-(4) all hold (see
+    :func:`neighbour_graph`). DBSCAN (``sklearn.cluster.DBSCAN``, precomputed sparse
+    graph) gives clusters; its noise points are dropped. Labels are brought back to full
+    resolution on the moving pixels, segments smaller than ``min_segment_area`` are
+    dropped, and the rest are numbered 1..K by decreasing area. This function sees no
+    images, so no halo removal happens here; use :func:`segment_motion` for that.
+
+    Parameters
+    ----------
+    flow : (H, W, 2) float32, (dx, dy) pixels, reference -> moving.
+    valid : optional (H, W) bool of pixels that may be clustered.
+    config : thresholds; see :class:`ClusterConfig`.
+
+    Returns
+    -------
+    (H, W) uint16 labels in the reference frame, 0 = background.
+    """
+    flow = check_flow("flow", flow)
+    if valid is not None:
+        valid = check_mask("valid", valid, flow.shape[:2])
+    if config.compensate_camera:
+        flow, _ = _compensate(flow, valid, config)
+    moving = _magnitude_at_least(flow, config.min_motion_px)
+    if valid is not None:
+        moving &= valid
+    return _cluster_moving(flow, moving, config)
+
+
+def _compensate(
+    flow: NDArray[np.float32], valid: NDArray[np.bool_] | None, config: ClusterConfig
+) -> tuple[NDArray[np.float32], NDArray[np.float64]]:
+    homography = _fit_table_homography(
+        flow, valid, config.homography_step, config.ransac_threshold_px, config.min_inlier_fraction
+    )
+    if _is_identity(homography, flow.shape[:2], config.identity_tol_px):
+        return flow, np.eye(3)
+    return flow - homography_flow(homography, flow.shape[:2]), homography
+
+
+# --------------------------------------------------------------------------- refinement
+
+
+def _affine_flow_fit(
+    flow: NDArray[np.float32], seg: NDArray[np.bool_], origin: tuple[int, int], step: int
+) -> NDArray[np.float64] | None:
+    """Robust affine motion ``(2, 3)`` (image coordinates) of a segment's flow, or None."""
+    ys, xs = np.nonzero(seg[::step, ::step])
+    if ys.size >= 6:
+        ys, xs = ys * step, xs * step
+    else:
+        ys, xs = np.nonzero(seg)
+        if ys.size < 6:
+            return None
+    ys = ys + origin[0]
+    xs = xs + origin[1]
+    src = np.stack([xs, ys], axis=1).astype(np.float32)
+    dst = src + flow[ys, xs]
+    # RANSAC, because the segment's rim carries flow smeared from its surroundings.
+    model, _ = cv2.estimateAffine2D(
+        src, dst, method=cv2.RANSAC, ransacReprojThreshold=1.0, maxIters=500, confidence=0.99
+    )
+    if model is None or not np.all(np.isfinite(model)):
+        return None
+    return np.asarray(model, dtype=np.float64)
+
+
+def _refine(
+    ref: NDArray[np.uint8],
+    mov: NDArray[np.uint8],
+    flow: NDArray[np.float32],
+    labels: NDArray[np.uint16],
+    background: tuple[NDArray[np.uint8], NDArray[np.float32]],
+    config: ClusterConfig,
+) -> NDArray[np.uint16]:
+    h, w = ref.shape
+    err_bg, e_bg = background
+    band = config.refine_band_px
+    reach_kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * band + 1, 2 * band + 1))
+    best_err = np.full((h, w), np.inf, np.float32)
+    best_lab = np.zeros((h, w), np.uint16)
+    for k, box in enumerate(ndi.find_objects(labels), start=1):
+        if box is None:
+            continue
+        y0, y1 = max(box[0].start - band, 0), min(box[0].stop + band, h)
+        x0, x1 = max(box[1].start - band, 0), min(box[1].stop + band, w)
+        roi = np.s_[y0:y1, x0:x1]
+        seg = labels[roi] == k
+        model = _affine_flow_fit(flow, seg, (y0, x0), config.grid_step)
+        if model is None:
+            # Too small to fit a motion: keep clustering's verdict.
+            better = seg & (best_err[roi] > 0)
+            best_err[roi][better] = 0.0
+            best_lab[roi][better] = k
+            continue
+        # warpAffine with WARP_INVERSE_MAP samples I_j at A_k x for ROI pixel x, so the
+        # ROI origin is folded into the translation.
+        roi_model = model.copy()
+        roi_model[:, 2] += model[:, :2] @ np.array([x0, y0], np.float64)
+        rh, rw = y1 - y0, x1 - x0
+        warped = cv2.warpAffine(
+            mov,
+            roi_model,
+            (rw, rh),
+            flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+            borderMode=cv2.BORDER_REPLICATE,
+        )
+        err_k = _abs_error(np.asarray(warped, dtype=np.uint8), ref[roi])
+        e_k = _box(err_k, config.patch_px)
+        gx = np.arange(rw, dtype=np.float64)[None, :]
+        gy = np.arange(rh, dtype=np.float64)[:, None]
+        tx = roi_model[0, 0] * gx + roi_model[0, 1] * gy + roi_model[0, 2]
+        ty = roi_model[1, 0] * gx + roi_model[1, 1] * gy + roi_model[1, 2]
+        inside = (tx >= 0) & (tx <= w - 1) & (ty >= 0) & (ty <= h - 1)
+        eb = e_bg[roi]
+        evidence = _window_evidence(err_bg[roi], err_k, eb, e_k, config)
+        untextured = seg & (np.maximum(eb, e_k) < config.texture_floor)
+        reach = cv2.dilate(seg.view(np.uint8), reach_kernel).view(bool)
+        cand = _open((reach & inside & (evidence | untextured)).view(np.uint8), config.open_px)
+        if config.fill_holes:
+            cand = _fill_holes(cand)
+        n, comp = cv2.connectedComponents(cand, connectivity=8)
+        touching = np.zeros(n, bool)
+        touching[comp[seg & (cand > 0)]] = True
+        touching[0] = False
+        better = touching[comp] & (e_k < best_err[roi])
+        best_err[roi][better] = e_k[better]
+        best_lab[roi][better] = k
+    return _relabel_by_area(best_lab, config.min_segment_area)
+
+
+def refine_segments(
+    reference_image: NDArray[np.uint8],
+    moving_image: NDArray[np.uint8],
+    flow: NDArray[np.float32],
+    labels: NDArray[np.uint16],
+    *,
+    background_flow: NDArray[np.float32] | None = None,
+    config: ClusterConfig = ClusterConfig(),
+) -> NDArray[np.uint16]:
+    """Move each segment's edge onto the object's edge by motion competition.
+
+    Dense flow is smooth across motion boundaries: inside an object's rim it is pulled
+    towards the table's motion, outside towards the object's. The paper clusters rigid
+    parts (Sec. II-B), so each segment ``k`` gets one affine motion ``A_k``, fitted by
+    RANSAC to its flow (robust to the smeared rim). Within ``refine_band_px`` of the
+    segment, a pixel belongs to ``k`` iff ``A_k`` explains the two images clearly better
+    than the table's motion (the test of :func:`motion_mask`, with ``A_k`` in place of
+    the per-pixel flow), or, where neither error exceeds ``texture_floor`` (no texture,
+    no evidence either way), iff clustering put it in ``k``. Holes are filled, pieces not
+    touching the original segment dropped, and a pixel claimed by several segments goes
+    to the one with the lowest error. Table that the object covers in frame j is
+    explained by neither motion and falls out.
+
+    Parameters
+    ----------
+    reference_image, moving_image : (H, W) uint8 frames i and j.
+    flow : (H, W, 2) float32 flow i -> j (total, not camera-compensated), pixels.
+    labels : (H, W) uint16 segments to refine, 0 = background.
+    background_flow : optional (H, W, 2) float32 flow of the table; zero if omitted.
+    config : thresholds; see :class:`ClusterConfig`.
+
+    Returns
+    -------
+    (H, W) uint16 refined labels, segments below ``min_segment_area`` dropped,
+    renumbered 1..K by decreasing area.
+    """
+    ref = check_image("reference_image", reference_image)
+    mov = check_image("moving_image", moving_image, ref.shape)
+    flow = check_flow("flow", flow, ref.shape)
+    labels = check_labels("labels", labels, ref.shape)
+    if background_flow is not None:
+        background_flow = check_flow("background_flow", background_flow, ref.shape)
+    background = _background_error(ref, mov, background_flow, config.patch_px)
+    return _refine(ref, mov, flow, labels, background, config)
+
+
+# --------------------------------------------------------------------------- pipeline
+
+
+def segment_motion(
+    reference_image: NDArray[np.uint8],
+    moving_image: NDArray[np.uint8],
+    flow: NDArray[np.float32],
+    *,
+    valid: NDArray[np.bool_] | None = None,
+    config: ClusterConfig = ClusterConfig(),
+) -> MotionSegmentation:
+    """Camera compensation, motion mask, clustering and refinement (Sec. II-B).
+
+    With ``config.halo_removal`` off this is compensation, a plain flow-magnitude mask
+    and :func:`cluster_flow`; with it on, the mask is :func:`motion_mask`'s photometric
+    one and the clusters are refined by :func:`refine_segments` (unless
+    ``refine_band_px`` is 0).
+
+    Parameters
+    ----------
+    reference_image : (H, W) uint8, frame i (before the nudge).
+    moving_image : (H, W) uint8, frame j (after the nudge).
+    flow : (H, W, 2) float32 flow i -> j, pixels.
+    valid : optional (H, W) bool of pixels that may be moving.
+    config : see :class:`ClusterConfig`.
+
+    Returns
+    -------
+    :class:`MotionSegmentation` in the reference frame.
+    """
+    ref = check_image("reference_image", reference_image)
+    mov = check_image("moving_image", moving_image, ref.shape)
+    flow = check_flow("flow", flow, ref.shape)
+    if valid is not None:
+        valid = check_mask("valid", valid, ref.shape)
+    if config.compensate_camera:
+        residual, homography = _compensate(flow, valid, config)
+    else:
+        residual, homography = flow, np.eye(3)
+    background_flow = None if residual is flow else flow - residual
+    background = (
+        _background_error(ref, mov, background_flow, config.patch_px)
+        if config.halo_removal
+        else None
+    )
+    moving = _motion_mask(ref, mov, flow, residual, background, valid, config)
+    labels = _cluster_moving(residual, moving, config)
+    if background is not None and config.refine_band_px > 0 and labels.any():
+        labels = _refine(ref, mov, flow, labels, background, config)
+    return MotionSegmentation(
+        labels=labels, moving=moving, residual_flow=residual, homography=homography
+    )

@@ -1,0 +1,531 @@
+"""The NudgeSeg method, written once: active step, repeated nudges, verification (Sec. II).
+
+:func:`run_nudgeseg` drives any :class:`~nudgeseg.robot.interface.Robot` with any
+:class:`~nudgeseg.perception.flow.FlowEstimator`:
+
+(a) *Active step* (Sec. II-A). Observe, move the camera by ``camera_translation_m``,
+    estimate flow and its uncertainty ``ρ`` between the two views, find the pile
+    (:func:`~nudgeseg.perception.pile.find_pile`) and nudge at ``N_1`` (Eq. (1)) into
+    the pile.
+(b) *Interactive steps* (Sec. II-B). After every nudge: flow between the frame before and
+    the frame after the nudge; motion clusters of that flow
+    (:func:`~nudgeseg.perception.cluster.segment_motion`, Eqs. (2)-(4)); the previous
+    hypothesis warped to the new frame (``Ĥ_j``) and merged with the clusters
+    (Algorithm 1, :func:`~nudgeseg.perception.masks.refine_hypothesis`); the policy
+    (Sec. II-B-1, Eq. (5)) picks the next nudge.
+(c) *Termination and verification* (Sec. II-C). Once ``H_{i+n}`` agrees with ``H_i``
+    (mean IoU, see :class:`NudgeSegConfig`), each segment is nudged once towards its
+    geometric centre; if a segment splits, the interactive steps resume, otherwise the
+    run ends. No run makes more than ``max_nudges`` nudges.
+
+Frames. A hypothesis always lives in the pixel grid of the latest frame. Every flow goes
+from the frame before a nudge to the frame after it, and the motion clusters of a nudge
+are defined on the *before* grid (where the objects were); so the previous hypothesis,
+the clusters and the object motion (flow minus the table's) are all forward-warped with
+that flow before they are merged. The active step's flow is computed from the moved
+view back to the first view, so that ``ρ``, the pile and ``N_1`` are in the coordinates
+of the view the robot nudges from.
+
+The loop draws and writes nothing; :class:`LoopHooks` hands every intermediate to the
+caller.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from nudgeseg.perception.cluster import ClusterConfig, MotionSegmentation, segment_motion
+from nudgeseg.perception.flow import FlowEstimator, FlowResult
+from nudgeseg.perception.masks import (
+    MaskConfig,
+    Refinement,
+    SegmentHistory,
+    mean_iou,
+    refine_hypothesis,
+    warp_flow,
+    warp_labels,
+)
+from nudgeseg.perception.pile import PileConfig, PileEstimate, PileNotFoundError, find_pile
+from nudgeseg.perception.policy import (
+    NoSegmentError,
+    PolicyConfig,
+    choose_nudge,
+    verification_nudge,
+)
+from nudgeseg.robot.interface import Frame, Robot
+
+__all__ = [
+    "NudgeSegConfig",
+    "StepTimings",
+    "StepRecord",
+    "NudgeSegResult",
+    "LoopHooks",
+    "run_nudgeseg",
+]
+
+StepKind = Literal["active", "interactive", "verification"]
+Termination = Literal["verified", "converged", "budget", "single_nudge", "pile_not_found"]
+
+
+@dataclass(frozen=True)
+class NudgeSegConfig:
+    """All knobs of the method except the flow backend's, which the estimator owns."""
+
+    pile: PileConfig = field(default_factory=PileConfig)  # active step, Sec. II-A
+    cluster: ClusterConfig = field(default_factory=ClusterConfig)  # Eqs. (2)-(4)
+    policy: PolicyConfig = field(default_factory=PolicyConfig)  # Sec. II-B-1
+    masks: MaskConfig = field(default_factory=MaskConfig)  # Algorithm 1
+    # Active-step camera motion, camera frame (x right, y down, z forward), metres.
+    camera_translation_m: tuple[float, float, float] = (0.03, 0.0, 0.0)
+    first_nudge_distance_m: float = 0.02  # push length of the first nudge at N_1, metres
+    n_compare: int = 2  # n of Sec. II-C: H_{i+n} is compared with H_i
+    # Convergence when 1 - meanIoU(H_i warped to i+n, H_{i+n}) <= tau_converge.
+    tau_converge: float = 0.15
+    max_nudges: int = 15  # hard bound on the nudges of a run, all kinds together
+    verification: bool = True  # ablation: False stops at convergence without verifying
+    propagation: bool = True  # ablation: False merges with the *unwarped* previous masks
+    single_large_nudge: bool = False  # ablation (0-MMS regime): one large nudge, no repeats
+    large_nudge_distance_m: float = 0.05  # push length in single_large_nudge mode, metres
+
+    def __post_init__(self) -> None:
+        if len(self.camera_translation_m) != 3 or not np.all(
+            np.isfinite(self.camera_translation_m)
+        ):
+            raise ValueError(
+                f"camera_translation_m must be 3 finite metres, got {self.camera_translation_m}"
+            )
+        if not np.linalg.norm(self.camera_translation_m) > 0:
+            raise ValueError(
+                "camera_translation_m must be non-zero: the active step needs parallax"
+            )
+        for name in ("first_nudge_distance_m", "large_nudge_distance_m"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        if self.n_compare < 1:
+            raise ValueError(f"n_compare must be >= 1, got {self.n_compare}")
+        if not 0.0 <= self.tau_converge < 1.0:
+            raise ValueError(f"tau_converge must be in [0, 1), got {self.tau_converge}")
+        if self.max_nudges < 1:
+            raise ValueError(f"max_nudges must be >= 1, got {self.max_nudges}")
+
+
+@dataclass(frozen=True)
+class StepTimings:
+    """Wall-clock seconds of the stages of one step."""
+
+    flow_s: float = 0.0  # flow estimation (both flows in the active step)
+    segmentation_s: float = 0.0  # motion segmentation; in the active step also find_pile
+    policy_s: float = 0.0  # choosing this step's nudge
+    propagation_s: float = 0.0  # warping and Algorithm 1
+    robot_s: float = 0.0  # robot motion and frame capture
+
+    @property
+    def total_s(self) -> float:
+        """Sum of all stages, seconds."""
+        return self.flow_s + self.segmentation_s + self.policy_s + self.propagation_s + self.robot_s
+
+    @property
+    def perception_s(self) -> float:
+        """Everything but the robot, seconds."""
+        return self.total_s - self.robot_s
+
+
+@dataclass(frozen=True)
+class StepRecord:
+    """One nudge of a run and what came of it."""
+
+    index: int  # 0 for the active step (camera move + first nudge), then 1, 2, ...
+    kind: StepKind  # active, interactive or verification
+    point_px: NDArray[np.float64]  # (2,) (u, v) where the tool started, pixels
+    direction_px: NDArray[np.float64]  # (2,) unit push direction in the image
+    distance_m: float  # push length, metres
+    label: int  # segment the nudge was aimed at (0 for the first nudge)
+    kappa: float  # κ of that segment (nan where no policy chose it)
+    reason: str  # why this nudge: "first_nudge", a policy reason, "verification", ...
+    contact: bool  # whether the robot reported touching something
+    n_clusters: int  # motion clusters of this nudge
+    n_segments: int  # segments in the hypothesis after this step
+    convergence: float  # 1 - meanIoU(H_{i-n}, H_i) after this step (nan before n steps)
+    split: bool  # verification only: the verified segment split
+    timings: StepTimings  # per-stage wall-clock seconds
+
+
+@dataclass(frozen=True)
+class NudgeSegResult:
+    """Outcome of :func:`run_nudgeseg`."""
+
+    labels: NDArray[np.uint16]  # (H, W) final hypothesis in the frame of `frame`
+    frame: Frame  # the last observation
+    pile: PileEstimate | None  # the active step's pile (None if none was found)
+    steps: tuple[StepRecord, ...]  # one record per nudge
+    hypotheses: tuple[NDArray[np.uint16], ...]  # H after each step, each in its own frame
+    frames: tuple[Frame, ...]  # the frame each hypothesis lives in
+    history: SegmentHistory  # which step created, updated, split or kept each segment
+    termination: Termination  # why the run ended
+
+    @property
+    def n_nudges(self) -> int:
+        """Number of nudges made."""
+        return len(self.steps)
+
+
+@dataclass(frozen=True)
+class LoopHooks:
+    """Optional callbacks through which callers watch a run; the loop draws nothing."""
+
+    # (frame before the camera move, frame after, their flow and rho, the pile)
+    on_active: Callable[[Frame, Frame, FlowResult, PileEstimate], None] | None = None
+    # (record, frame before the nudge, frame after, flow before -> after, hypothesis after)
+    on_step: Callable[[StepRecord, Frame, Frame, FlowResult, NDArray[np.uint16]], None] | None = (
+        None
+    )
+
+
+@dataclass
+class _Perceived:
+    """What one nudge produced: the new frame, its flow, clusters and refined hypothesis."""
+
+    after: Frame
+    flow: FlowResult
+    motion: MotionSegmentation
+    refinement: Refinement
+    policy_flow: NDArray[np.float32]  # residual flow warped onto the after grid
+    policy_valid: NDArray[np.bool_]  # where a flow vector arrived on the after grid
+    contact: bool
+    timings: StepTimings
+
+
+class _Run:
+    """State of one run; :func:`run_nudgeseg` is its only user."""
+
+    def __init__(
+        self,
+        robot: Robot,
+        flow: FlowEstimator,
+        config: NudgeSegConfig,
+        hooks: LoopHooks,
+    ) -> None:
+        self.robot, self.flow, self.cfg, self.hooks = robot, flow, config, hooks
+        self.steps: list[StepRecord] = []
+        self.hypotheses: list[NDArray[np.uint16]] = []
+        self.frames: list[Frame] = []
+        self.history = SegmentHistory()
+        # Past hypotheses warped along to the latest frame, for the test of Sec. II-C.
+        self.window: list[NDArray[np.uint16]] = []
+
+    @property
+    def budget_left(self) -> int:
+        return self.cfg.max_nudges - len(self.steps)
+
+    def perceive(
+        self,
+        before: Frame,
+        labels: NDArray[np.uint16],
+        point: NDArray[np.float64],
+        direction: NDArray[np.float64],
+        distance_m: float,
+    ) -> _Perceived:
+        """Nudge, then flow, motion clusters, propagation and Algorithm 1."""
+        t0 = time.perf_counter()
+        report = self.robot.nudge(point, direction, distance_m)
+        after = report.frame
+        t1 = time.perf_counter()
+        fr = self.flow.estimate(before, after)
+        t2 = time.perf_counter()
+        motion = segment_motion(before.image, after.image, fr.flow, config=self.cfg.cluster)
+        t3 = time.perf_counter()
+        # The previous hypothesis and this nudge's clusters and object motion live on the
+        # before grid; the hypothesis of this step lives on the after grid, so all three
+        # are carried over by the nudge's own flow.
+        propagated = warp_labels(labels, fr.flow) if self.cfg.propagation else labels
+        close = self.cfg.masks.close_radius_px
+        clusters = warp_labels(motion.labels, fr.flow, close_radius_px=close)
+        # The object motion (table motion removed), moved onto the after grid; Algorithm 1
+        # uses it to tell what moved with a cluster, the policy for Σ of Eq. (5).
+        motion_j, motion_valid = warp_flow(motion.residual_flow)
+        refinement = refine_hypothesis(
+            propagated,
+            clusters,
+            config=self.cfg.masks,
+            flow=motion_j,
+            flow_valid=motion_valid,
+            step=len(self.steps),
+        )
+        self.window = [warp_labels(h, fr.flow) for h in self.window]
+        t4 = time.perf_counter()
+        timings = StepTimings(
+            flow_s=t2 - t1, segmentation_s=t3 - t2, propagation_s=t4 - t3, robot_s=t1 - t0
+        )
+        return _Perceived(
+            after, fr, motion, refinement, motion_j, motion_valid, bool(report.contact), timings
+        )
+
+    def commit(
+        self,
+        before: Frame,
+        p: _Perceived,
+        *,
+        kind: StepKind,
+        point: NDArray[np.float64],
+        direction: NDArray[np.float64],
+        distance_m: float,
+        label: int,
+        kappa: float,
+        reason: str,
+        split: bool,
+        extra: StepTimings,
+    ) -> StepRecord:
+        """Record a perceived step, update the convergence window and call the hook."""
+        labels = p.refinement.labels
+        self.history.add(p.refinement.events)
+        self.window.append(labels)
+        n = self.cfg.n_compare
+        self.window = self.window[-(n + 1) :]
+        convergence = (
+            1.0 - mean_iou(self.window[0], labels) if len(self.window) == n + 1 else float("nan")
+        )
+        timings = StepTimings(
+            flow_s=p.timings.flow_s + extra.flow_s,
+            segmentation_s=p.timings.segmentation_s + extra.segmentation_s,
+            policy_s=p.timings.policy_s + extra.policy_s,
+            propagation_s=p.timings.propagation_s + extra.propagation_s,
+            robot_s=p.timings.robot_s + extra.robot_s,
+        )
+        record = StepRecord(
+            index=len(self.steps),
+            kind=kind,
+            point_px=np.asarray(point, dtype=np.float64),
+            direction_px=np.asarray(direction, dtype=np.float64),
+            distance_m=float(distance_m),
+            label=int(label),
+            kappa=float(kappa),
+            reason=reason,
+            contact=p.contact,
+            n_clusters=int(p.motion.labels.max()),
+            n_segments=len(p.refinement.events),
+            convergence=float(convergence),
+            split=split,
+            timings=timings,
+        )
+        self.steps.append(record)
+        self.hypotheses.append(labels)
+        self.frames.append(p.after)
+        if self.hooks.on_step is not None:
+            self.hooks.on_step(record, before, p.after, p.flow, labels)
+        return record
+
+
+def _rho_in_view(result: FlowResult, *, margin_px: float = 12.0) -> NDArray[np.float32]:
+    """ρ with the pixels whose flow leaves the other view set to zero.
+
+    A pixel whose flow points out of the image, or to within ``margin_px`` (about one
+    flow patch) of its border, has no reliable correspondence because the camera moved,
+    not because the pile occludes it; its ρ says nothing about depth and would put a
+    band of "pile" along the image border.
+    """
+    flow, rho = result.flow, result.uncertainty
+    h, w = rho.shape
+    us = np.arange(w, dtype=np.float32)[None, :] + flow[..., 0]
+    vs = np.arange(h, dtype=np.float32)[:, None] + flow[..., 1]
+    inside = (us >= margin_px) & (us <= w - 1 - margin_px)
+    inside &= (vs >= margin_px) & (vs <= h - 1 - margin_px)
+    return np.where(inside, rho, 0.0).astype(np.float32)
+
+
+def _retry_from_pile(
+    pile: PileEstimate, rng: np.random.Generator, offset_px: float
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """A push into the pile from a random vertex of its hull, for when nothing is segmented.
+
+    Used when a nudge moved nothing the clustering could see (the tool missed, or the
+    objects did not budge), so the policy has no segment to work on.
+    """
+    poly = pile.hull_polygon
+    vertex = poly[int(rng.integers(len(poly)))]
+    d = pile.pile_centroid - vertex
+    norm = float(np.linalg.norm(d))
+    d = pile.first_direction if norm < 1e-6 else d / norm
+    return vertex - offset_px * d, d
+
+
+def run_nudgeseg(
+    robot: Robot,
+    flow: FlowEstimator,
+    *,
+    config: NudgeSegConfig = NudgeSegConfig(),
+    seed: int | np.random.Generator | None = None,
+    hooks: LoopHooks | None = None,
+) -> NudgeSegResult:
+    """Segment the objects of a pile by repeated nudging (Sec. II, the whole method).
+
+    Parameters
+    ----------
+    robot : the robot to drive; nudge points are in the pixels of its current view.
+    flow : flow backend used for every flow of the run (active and interactive).
+    config : all method knobs.
+    seed : seed or generator, converted once; used by the random policy and the retry
+        push when a nudge revealed nothing.
+    hooks : optional callbacks (pictures, progress).
+
+    Returns
+    -------
+    :class:`NudgeSegResult`; ``labels`` is (H, W) uint16 in the last frame's pixels.
+    ``termination`` is ``"verified"`` (converged and no segment split on verification),
+    ``"converged"`` (verification disabled), ``"budget"`` (``max_nudges`` reached),
+    ``"single_nudge"`` (``single_large_nudge`` mode) or ``"pile_not_found"``.
+    """
+    cfg = config
+    rng = np.random.default_rng(seed)
+    hooks = hooks or LoopHooks()
+    run = _Run(robot, flow, cfg, hooks)
+
+    def result(
+        labels: NDArray[np.uint16], frame: Frame, pile: PileEstimate | None, why: Termination
+    ) -> NudgeSegResult:
+        return NudgeSegResult(
+            labels,
+            frame,
+            pile,
+            tuple(run.steps),
+            tuple(run.hypotheses),
+            tuple(run.frames),
+            run.history,
+            why,
+        )
+
+    # (a) Active step, Sec. II-A.
+    t0 = time.perf_counter()
+    frame0 = robot.observe()
+    frame1 = robot.move_camera(np.asarray(cfg.camera_translation_m, dtype=np.float64))
+    t1 = time.perf_counter()
+    # Reference = the moved view: rho, the pile and N_1 come out in the pixels of the
+    # view the robot stays at and nudges from.
+    active_flow = flow.estimate(frame1, frame0)
+    t2 = time.perf_counter()
+    empty = np.zeros(frame1.image.shape, np.uint16)
+    try:
+        pile = find_pile(_rho_in_view(active_flow), config=cfg.pile)
+    except PileNotFoundError:
+        return result(empty, frame1, None, "pile_not_found")
+    t3 = time.perf_counter()
+    if hooks.on_active is not None:
+        hooks.on_active(frame0, frame1, active_flow, pile)
+    active_extra = StepTimings(flow_s=t2 - t1, segmentation_s=t3 - t2, robot_s=t1 - t0)
+
+    distance = cfg.large_nudge_distance_m if cfg.single_large_nudge else cfg.first_nudge_distance_m
+    before = frame1
+    p = run.perceive(before, empty, pile.first_point, pile.first_direction, distance)
+    run.commit(
+        before,
+        p,
+        kind="active",
+        point=pile.first_point,
+        direction=pile.first_direction,
+        distance_m=distance,
+        label=0,
+        kappa=float("nan"),
+        reason="first_nudge",
+        split=False,
+        extra=active_extra,
+    )
+    if cfg.single_large_nudge:
+        return result(p.refinement.labels, p.after, pile, "single_nudge")
+
+    labels, before, last = p.refinement.labels, p.after, p
+    while True:
+        # (b) Interactive steps until H_{i+n} agrees with H_i.
+        converged = False
+        while run.budget_left > 0:
+            t0 = time.perf_counter()
+            try:
+                d = choose_nudge(
+                    last.policy_flow, labels, config=cfg.policy, rng=rng, valid=last.policy_valid
+                )
+                point, direction, label, kappa, reason = (
+                    d.point_px,
+                    d.direction_px,
+                    d.label,
+                    d.kappa,
+                    d.reason,
+                )
+            except NoSegmentError:
+                # No segment to work on (nothing moved yet): push into the pile again.
+                point, direction = _retry_from_pile(pile, rng, cfg.policy.boundary_offset_px)
+                label, kappa, reason = 0, float("nan"), "no_segment_pile_retry"
+            policy_s = time.perf_counter() - t0
+            p = run.perceive(before, labels, point, direction, cfg.policy.distance_m)
+            rec = run.commit(
+                before,
+                p,
+                kind="interactive",
+                point=point,
+                direction=direction,
+                distance_m=cfg.policy.distance_m,
+                label=label,
+                kappa=kappa,
+                reason=reason,
+                split=False,
+                extra=StepTimings(policy_s=policy_s),
+            )
+            labels, before, last = p.refinement.labels, p.after, p
+            if labels.any() and rec.convergence <= cfg.tau_converge:
+                converged = True
+                break
+        if not converged:
+            return result(labels, before, pile, "budget")
+        if not cfg.verification:
+            return result(labels, before, pile, "converged")
+
+        # (c) Verification, Sec. II-C: each segment once, towards its geometric centre.
+        pending = [e.label for e in run.history.at(run.steps[-1].index)]
+        split_any = False
+        while pending:
+            if run.budget_left <= 0:
+                return result(labels, before, pile, "budget")
+            target = pending.pop(0)
+            mask = labels == target
+            t0 = time.perf_counter()
+            point, direction = verification_nudge(
+                mask, offset_px=cfg.policy.boundary_offset_px, avoid=(labels > 0) & ~mask
+            )
+            policy_s = time.perf_counter() - t0
+            p = run.perceive(before, labels, point, direction, cfg.policy.distance_m)
+            events = p.refinement.events
+            # A split is the refinement giving the verified segment more than one
+            # descendant: two motion clusters in it, or a cluster plus a static remainder.
+            children = [e for e in events if target in e.parents]
+            split = len(children) > 1
+            run.commit(
+                before,
+                p,
+                kind="verification",
+                point=point,
+                direction=direction,
+                distance_m=cfg.policy.distance_m,
+                label=target,
+                kappa=float("nan"),
+                reason="verification",
+                split=split,
+                extra=StepTimings(policy_s=policy_s),
+            )
+            labels, before, last = p.refinement.labels, p.after, p
+            if split:
+                split_any = True
+                break
+            # Labels are renumbered by every refinement: follow the pending segments.
+            renumber = {
+                e.parents[0]: e.label
+                for e in events
+                if e.action in ("updated", "kept") and e.parents
+            }
+            pending = [renumber[q] for q in pending if q in renumber]
+        if not split_any:
+            return result(labels, before, pile, "verified")
+        # A segment split: back to the interactive steps, with a fresh convergence window.
+        run.window = [labels]

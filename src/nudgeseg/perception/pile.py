@@ -1,0 +1,247 @@
+"""Find the object pile and the first nudge from flow uncertainty (Sec. II-A, Eq. 1).
+
+The camera is moved over the table; where the pile stands out of the table plane the
+flow between the two views has occlusions, and rho (see :mod:`nudgeseg.perception.flow`)
+is high. Thresholding and morphology on rho give blobs ``{O_k}`` that are subsets of the
+pile; their convex hull ``C({O})`` is the pile hypothesis, and the blob with the highest
+mean rho sets where and in which direction the first nudge goes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from nudgeseg.perception.checks import check_map
+
+__all__ = ["PileConfig", "PileEstimate", "PileNotFoundError", "find_pile", "rho_threshold"]
+
+
+class PileNotFoundError(ValueError):
+    """No blob of high flow uncertainty survived thresholding and morphology."""
+
+
+@dataclass(frozen=True)
+class PileConfig:
+    """Settings of the pile finder (Sec. II-A).
+
+    The threshold on rho is robust to how much of the image the pile covers:
+    ``max(min_rho, median(rho) + mad_factor * 1.4826 * MAD(rho))``, i.e. pixels that are
+    outliers of the mostly-table rho distribution. A percentile rule would always
+    declare its top fraction a pile, even when there is none; Otsu assumes two
+    comparable modes, while occlusion boundaries are a thin tail.
+    """
+
+    mad_factor: float = 5.0  # k in median + k * sigma_MAD, sigma_MAD = 1.4826 MAD
+    min_rho: float = 0.5  # absolute floor on the threshold, rho units (pixels for forward-backward)
+    open_px: int = 3  # diameter of the elliptic opening that removes speckle, pixels (0 = off)
+    close_px: int = 15  # diameter of the elliptic closing that joins boundary fragments, pixels
+    min_blob_area: int = 100  # smallest blob O_k kept, pixels
+    border_px: int = 4  # image border ignored, pixels (flow there leaves the view)
+    # Where the first push is aimed from N_1: the centroid of all blobs' hull C({O})
+    # ("pile") or the centroid of the chosen blob O_kappa ("blob"); both lie inside C({O}).
+    direction_target: Literal["pile", "blob"] = "pile"
+
+    def __post_init__(self) -> None:
+        if not self.mad_factor >= 0:
+            raise ValueError(f"mad_factor must be >= 0, got {self.mad_factor}")
+        if not self.min_rho >= 0:
+            raise ValueError(f"min_rho must be >= 0, got {self.min_rho}")
+        for name in ("open_px", "close_px", "border_px"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.min_blob_area < 1:
+            raise ValueError(f"min_blob_area must be >= 1, got {self.min_blob_area}")
+        if self.direction_target not in ("pile", "blob"):
+            raise ValueError(
+                f"direction_target must be 'pile' or 'blob', got {self.direction_target!r}"
+            )
+
+
+@dataclass(frozen=True)
+class PileEstimate:
+    """The pile hypothesis and the first nudge (Sec. II-A). Pixel coordinates are (u, v)."""
+
+    blobs: NDArray[np.uint16]  # (H, W) labels of the blobs O_k, 0 = none, 1..K
+    hull: NDArray[np.bool_]  # (H, W) mask of the convex hull C({O}) of all blobs
+    hull_polygon: NDArray[np.float64]  # (M, 2) vertices (u, v) of C({O}), in order
+    chosen_blob: int  # kappa = argmax_k E(rho(O_k)), a label in blobs
+    first_point: NDArray[np.float64]  # (2,) N_1 (u, v), Eq. (1)
+    first_direction: NDArray[np.float64]  # (2,) unit image direction of the first push
+    threshold: float  # the rho threshold that was applied
+    blob_mean_rho: NDArray[np.float64]  # (K,) E(rho(O_k)) for labels 1..K
+    pile_centroid: NDArray[np.float64]  # (2,) centroid (u, v) of C({O})
+    blob_centroid: NDArray[np.float64]  # (2,) centroid (u, v) of O_kappa
+    chosen_hull_polygon: NDArray[np.float64]  # (M', 2) vertices (u, v) of C(O_kappa)
+
+
+def rho_threshold(uncertainty: NDArray[np.float32], *, config: PileConfig = PileConfig()) -> float:
+    """The rho threshold of :class:`PileConfig` for an uncertainty map.
+
+    Parameters
+    ----------
+    uncertainty : (H, W) float32 rho (already restricted to the pixels to consider, or
+        the whole map).
+
+    Returns
+    -------
+    ``max(min_rho, median + mad_factor * 1.4826 * MAD)`` in rho's units.
+    """
+    values = np.asarray(uncertainty, dtype=np.float32).ravel()
+    med = float(np.median(values))
+    mad = float(np.median(np.abs(values - med)))
+    return max(config.min_rho, med + config.mad_factor * 1.4826 * mad)
+
+
+def _ellipse(diameter: int) -> NDArray[np.uint8]:
+    return np.asarray(cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (diameter, diameter)), np.uint8)
+
+
+def _hull_of_mask(mask: NDArray[np.uint8]) -> NDArray[np.float64]:
+    """(M, 2) float (u, v) vertices of the convex hull of a non-empty mask's pixels."""
+    # The hull of the pixels equals the hull of their outer contours, which are far fewer.
+    contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    points = np.concatenate([c.reshape(-1, 2) for c in contours], axis=0)
+    return cv2.convexHull(points).reshape(-1, 2).astype(np.float64)
+
+
+def _polygon_centroid(polygon: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Area centroid (u, v) of a simple polygon; the vertex mean if it is degenerate."""
+    x, y = polygon[:, 0], polygon[:, 1]
+    xn, yn = np.roll(x, -1), np.roll(y, -1)
+    cross = x * yn - xn * y
+    area = cross.sum() / 2.0
+    if abs(area) < 1e-9:
+        return polygon.mean(axis=0)
+    return np.array([((x + xn) * cross).sum() / (6 * area), ((y + yn) * cross).sum() / (6 * area)])
+
+
+def find_pile(
+    uncertainty: NDArray[np.float32], *, config: PileConfig = PileConfig()
+) -> PileEstimate:
+    """Blobs of high rho, their convex hull, and the first nudge point and direction.
+
+    Steps (Sec. II-A): threshold rho (rule in :class:`PileConfig`), open and close, keep
+    connected blobs ``O_k`` of at least ``min_blob_area`` pixels; ``C({O})`` is the convex
+    hull of all blobs; ``kappa = argmax_k E(rho(O_k))``; ``N_1`` by Eq. (1).
+
+    On Eq. (1) versus the text: the text calls N_1 "the closest point to the centroid",
+    Eq. (1) takes the point of the hull ``C(O_kappa)`` *farthest* from the centroid of
+    ``O_kappa``. We implement Eq. (1). The tool has to be put down outside the objects
+    and push into them; the farthest hull vertex is an extreme point of the blob, on its
+    outside, while the closest point of the blob to its centroid would be inside the
+    blob, i.e. on top of an object. The first push direction is the unit vector from
+    N_1 towards the centroid of ``C({O})`` (``direction_target="pile"``) or of
+    ``O_kappa`` (``"blob"``); since N_1 lies in the convex ``C({O})``, the ray points into
+    the pile either way. If N_1 coincides with the chosen target, the other target is
+    used, and if both coincide the push goes along the blob's major axis.
+
+    Parameters
+    ----------
+    uncertainty : (H, W) real rho map, larger = less certain; finite.
+    config : thresholds and morphology.
+
+    Returns
+    -------
+    :class:`PileEstimate`, all coordinates (u, v) pixels.
+
+    Raises
+    ------
+    ValueError
+        If ``uncertainty`` is not a finite 2-D array.
+    PileNotFoundError
+        If no blob survives (no part of the image is an outlier of rho).
+    """
+    rho = check_map("uncertainty", uncertainty)
+    h, w = rho.shape
+    b = config.border_px
+    if 2 * b >= h or 2 * b >= w:
+        raise ValueError(f"uncertainty of shape {rho.shape} is too small for border_px={b}")
+
+    # A quarter of the pixels estimate the median and MAD as well as all of them do,
+    # at a quarter of the cost of the partial sorts.
+    threshold = rho_threshold(rho[b : h - b : 2, b : w - b : 2], config=config)
+    mask = (rho > threshold).view(np.uint8)
+    if b > 0:
+        mask[:b], mask[h - b :], mask[:, :b], mask[:, w - b :] = 0, 0, 0, 0
+    if config.open_px > 1:
+        mask = np.asarray(
+            cv2.morphologyEx(mask, cv2.MORPH_OPEN, _ellipse(config.open_px)), np.uint8
+        )
+    if config.close_px > 1:
+        closed = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, _ellipse(config.close_px))
+        mask = np.asarray(closed, np.uint8)
+
+    n, components, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    comp = np.asarray(components, dtype=np.int32)
+    keep = np.flatnonzero(stats[1:, cv2.CC_STAT_AREA] >= config.min_blob_area) + 1
+    if keep.size == 0:
+        raise PileNotFoundError(
+            f"no blob of rho > {threshold:.3g} with area >= {config.min_blob_area} px "
+            f"(rho median {float(np.median(rho)):.3g}, max {float(rho.max()):.3g}); "
+            "move the camera further, or lower PileConfig.mad_factor / min_rho"
+        )
+    remap = np.zeros(n, np.uint16)
+    remap[keep] = np.arange(1, keep.size + 1, dtype=np.uint16)
+    blobs = np.take(remap, comp)
+
+    def blob_roi(component: int) -> tuple[tuple[slice, slice], NDArray[np.bool_]]:
+        x, y, bw, bh = stats[component, :4]
+        roi = np.s_[y : y + bh, x : x + bw]
+        return roi, comp[roi] == component
+
+    # E(rho(O_k)) per blob, each over its bounding box only.
+    mean_rho = np.empty(keep.size)
+    for k, component in enumerate(keep):
+        roi, sel = blob_roi(int(component))
+        mean_rho[k] = float(rho[roi][sel].mean())
+    kappa = int(np.argmax(mean_rho)) + 1
+
+    hull_polygon = _hull_of_mask((blobs > 0).view(np.uint8))
+    hull = np.zeros((h, w), np.uint8)
+    cv2.fillConvexPoly(hull, np.round(hull_polygon).astype(np.int32), 1)
+    pile_centroid = _polygon_centroid(hull_polygon)
+
+    roi, chosen = blob_roi(int(keep[kappa - 1]))
+    origin = np.array([roi[1].start, roi[0].start], np.float64)
+    vs, us = np.nonzero(chosen)
+    us = us + origin[0]
+    vs = vs + origin[1]
+    blob_centroid = np.array([us.mean(), vs.mean()])
+    chosen_hull = _hull_of_mask(chosen.view(np.uint8)) + origin
+    # Eq. (1): N_1 = argmax_x || C(O_kappa)_x - centroid(O_kappa) ||; the maximum of a
+    # convex function over a convex polygon is attained at a vertex.
+    dist = np.linalg.norm(chosen_hull - blob_centroid, axis=1)
+    first_point = chosen_hull[int(np.argmax(dist))].copy()
+
+    targets = [pile_centroid, blob_centroid]
+    if config.direction_target == "blob":
+        targets.reverse()
+    direction = None
+    for target in targets:
+        d = target - first_point
+        if np.linalg.norm(d) > 1e-6:
+            direction = d / np.linalg.norm(d)
+            break
+    if direction is None:
+        # Degenerate: a blob whose farthest hull vertex is its centroid has no extent.
+        cov = np.cov(np.stack([us, vs])) if us.size > 1 else np.eye(2)
+        direction = np.linalg.eigh(cov)[1][:, -1]
+
+    return PileEstimate(
+        blobs=blobs,
+        hull=hull.astype(bool),
+        hull_polygon=hull_polygon,
+        chosen_blob=kappa,
+        first_point=first_point,
+        first_direction=np.asarray(direction, dtype=np.float64),
+        threshold=float(threshold),
+        blob_mean_rho=mean_rho.astype(np.float64),
+        pile_centroid=pile_centroid,
+        blob_centroid=blob_centroid,
+        chosen_hull_polygon=chosen_hull,
+    )

@@ -1,0 +1,209 @@
+"""Flow backends and input checks, on synthetic images with known motion."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from nudgeseg.geometry import CameraIntrinsics
+from nudgeseg.perception.checks import (
+    check_flow,
+    check_image,
+    check_labels,
+    check_map,
+    check_mask,
+    check_same_shape,
+)
+from nudgeseg.perception.flow import (
+    FLOW_BACKENDS,
+    DISConfig,
+    DISFlow,
+    FlowEstimator,
+    FlowResult,
+    OracleFlow,
+    forward_backward_error,
+    make_flow_estimator,
+    warp_by_flow,
+)
+from nudgeseg.robot.interface import Frame
+
+H, W = 240, 320
+
+
+def texture(rng: np.random.Generator, shape: tuple[int, int], sigma: float = 2.0) -> np.ndarray:
+    t = cv2.GaussianBlur(rng.random(shape).astype(np.float32), (0, 0), sigma)
+    t = (t - t.min()) / (t.max() - t.min())
+    return (255 * t).astype(np.uint8)
+
+
+def translated(img: np.ndarray, dx: float, dy: float) -> np.ndarray:
+    """``img`` content moved by (dx, dy): out(x + d) = img(x)."""
+    m = np.float32([[1, 0, dx], [0, 1, dy]])
+    return cv2.warpAffine(
+        img, m, img.shape[::-1], flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT
+    )
+
+
+def moving_disc(seed: int = 0, shift: tuple[int, int] = (6, 2), radius: int = 40):
+    """Textured disc on a textured table, translated by ``shift``; returns a, b, disc mask."""
+    rng = np.random.default_rng(seed)
+    bg = texture(rng, (H, W))
+    obj = texture(rng, (H, W))
+    yy, xx = np.mgrid[0:H, 0:W]
+    c = (W / 2, H / 2)
+    in_a = (xx - c[0]) ** 2 + (yy - c[1]) ** 2 < radius**2
+    in_b = (xx - c[0] - shift[0]) ** 2 + (yy - c[1] - shift[1]) ** 2 < radius**2
+    a = np.where(in_a, obj, bg)
+    b = np.where(in_b, np.roll(obj, shift[::-1], axis=(0, 1)), bg)
+    return a.astype(np.uint8), b.astype(np.uint8), in_a
+
+
+def frame(img: np.ndarray, index: int) -> Frame:
+    intr = CameraIntrinsics.from_fov(img.shape[1], img.shape[0], 60.0)
+    return Frame(image=img, intrinsics=intr, pose=np.eye(4), index=index)
+
+
+@pytest.mark.parametrize("preset", ["ultrafast", "fast", "medium"])
+def test_dis_recovers_subpixel_translation_in_interior(preset: str) -> None:
+    rng = np.random.default_rng(1)
+    a = texture(rng, (H, W))
+    b = translated(a, 3.3, -2.7)
+    res = DISFlow(DISConfig(preset=preset)).estimate_images(a, b)
+    assert res.flow.shape == (H, W, 2) and res.flow.dtype == np.float32
+    err = np.linalg.norm(res.flow - np.float32([3.3, -2.7]), axis=2)[16:-16, 16:-16]
+    assert err.mean() < 0.5
+    assert np.percentile(err, 95) < 0.5
+
+
+def test_dis_zero_motion_gives_zero_flow_and_low_rho() -> None:
+    a = texture(np.random.default_rng(2), (H, W))
+    res = DISFlow().estimate_images(a, a.copy())
+    assert np.abs(res.flow).max() < 0.05
+    assert res.uncertainty.max() < 0.1
+
+
+def test_rho_is_high_on_occlusion_boundary_and_low_on_background() -> None:
+    a, b, disc = moving_disc()
+    res = DISFlow(DISConfig(uncertainty="forward_backward")).estimate_images(a, b)
+    rho = res.uncertainty
+    assert rho.dtype == np.float32 and rho.shape == (H, W) and rho.min() >= 0
+    ring = cv2.dilate(disc.view(np.uint8), np.ones((7, 7), np.uint8)) > cv2.erode(
+        disc.view(np.uint8), np.ones((7, 7), np.uint8)
+    )
+    far = ~(cv2.dilate(disc.view(np.uint8), np.ones((41, 41), np.uint8)).astype(bool))
+    far[:16], far[-16:], far[:, :16], far[:, -16:] = False, False, False, False
+    assert np.median(rho[ring]) > 5 * np.median(rho[far])
+    assert np.median(rho[ring]) > 0.5
+
+
+def test_photometric_and_no_uncertainty_modes() -> None:
+    a, b, _ = moving_disc()
+    photometric = DISFlow(DISConfig(uncertainty="photometric")).estimate_images(a, b)
+    none = DISFlow(DISConfig(uncertainty="none")).estimate_images(a, b)
+    assert photometric.uncertainty.min() >= 0 and photometric.uncertainty.max() > 0
+    assert not none.uncertainty.any()
+    np.testing.assert_array_equal(photometric.flow, none.flow)
+
+
+def test_forward_backward_error_is_zero_for_consistent_pair() -> None:
+    fwd = np.zeros((H, W, 2), np.float32)
+    fwd[..., 0] = 2.5
+    bwd = -fwd
+    assert forward_backward_error(fwd, bwd)[:, : W - 4].max() < 1e-5
+    assert forward_backward_error(fwd, np.zeros_like(fwd)).min() == pytest.approx(2.5)
+
+
+def test_warp_by_flow_undoes_translation() -> None:
+    a = texture(np.random.default_rng(3), (H, W))
+    b = np.roll(a, (2, 5), axis=(0, 1))  # content moves by (dx, dy) = (5, 2)
+    flow = np.zeros((H, W, 2), np.float32)
+    flow[...] = (5, 2)
+    back = warp_by_flow(b, flow)
+    np.testing.assert_array_equal(back[:-2, :-5], a[:-2, :-5])
+
+
+def test_dis_estimate_takes_frames_and_is_a_flow_estimator() -> None:
+    a, b, _ = moving_disc()
+    dis = DISFlow()
+    assert isinstance(dis, FlowEstimator) and dis.name == "dis"
+    res = dis.estimate(frame(a, 0), frame(b, 1))
+    np.testing.assert_array_equal(res.flow, dis.estimate_images(a, b).flow)
+
+
+def test_oracle_flow_calls_lookup_with_indices_and_flags_invalid() -> None:
+    calls = []
+    gt = np.full((H, W, 2), 3.0, np.float32)
+    valid = np.ones((H, W), bool)
+    valid[:, :10] = False
+
+    def lookup(i: int, j: int):
+        calls.append((i, j))
+        return gt, valid
+
+    oracle = OracleFlow(lookup, invalid_uncertainty=50.0)
+    assert isinstance(oracle, FlowEstimator) and oracle.name == "oracle"
+    img = np.zeros((H, W), np.uint8)
+    res = oracle.estimate(frame(img, 4), frame(img, 7))
+    assert calls == [(4, 7)]
+    assert isinstance(res, FlowResult)
+    assert np.all(res.flow[:, :10] == 0) and np.all(res.flow[:, 10:] == 3.0)
+    assert np.all(res.uncertainty[:, :10] == 50.0) and np.all(res.uncertainty[:, 10:] == 0.0)
+
+
+def test_registry() -> None:
+    assert set(FLOW_BACKENDS) >= {"dis", "oracle"}
+    dis = make_flow_estimator("dis", preset="fast")
+    assert isinstance(dis, DISFlow) and dis.config.preset == "fast"
+    with pytest.raises(ValueError, match="lookup"):
+        make_flow_estimator("oracle")
+    oracle = make_flow_estimator("oracle", lookup=lambda i, j: (None, None))
+    assert isinstance(oracle, OracleFlow)
+    with pytest.raises(ValueError, match="unknown flow backend"):
+        make_flow_estimator("pwc")
+
+
+def test_dis_config_rejects_bad_values() -> None:
+    with pytest.raises(ValueError, match="preset"):
+        DISConfig(preset="slow")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="rho_blur_sigma"):
+        DISConfig(rho_blur_sigma=-1.0)
+
+
+def test_dis_rejects_bad_images() -> None:
+    a = np.zeros((H, W), np.uint8)
+    with pytest.raises(ValueError, match="reference_image.*uint8"):
+        DISFlow().estimate_images(a.astype(np.float32), a)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="moving_image.*shape"):
+        DISFlow().estimate_images(a, a[:-1])
+    with pytest.raises(ValueError, match="reference_image.*non-empty"):
+        DISFlow().estimate_images(a[:0], a[:0])
+    with pytest.raises(ValueError, match="reference_image.*2-D"):
+        DISFlow().estimate_images(np.zeros((H, W, 3), np.uint8), a)
+
+
+def test_checks_name_argument_and_value() -> None:
+    flow = np.zeros((4, 5, 2), np.float32)
+    flow[0, 0, 0] = np.nan
+    flow[1, 1, 1] = np.inf
+    with pytest.raises(ValueError, match="my_flow has 2 non-finite"):
+        check_flow("my_flow", flow)
+    with pytest.raises(ValueError, match=r"my_flow must have shape \(H, W, 2\), got \(4, 5, 3\)"):
+        check_flow("my_flow", np.zeros((4, 5, 3)))
+    with pytest.raises(ValueError, match=r"my_flow must have spatial shape \(3, 5\)"):
+        check_flow("my_flow", np.zeros((4, 5, 2)), shape=(3, 5))
+    with pytest.raises(ValueError, match="my_flow must be a"):
+        check_flow("my_flow", [[0.0, 0.0]])
+    assert check_flow("f", np.zeros((2, 2, 2), np.float64)).dtype == np.float32
+    with pytest.raises(ValueError, match="img.*uint8.*float64"):
+        check_image("img", np.zeros((3, 3)))
+    with pytest.raises(ValueError, match="labels has negative"):
+        check_labels("labels", np.full((3, 3), -1, np.int32))
+    assert check_labels("labels", np.ones((3, 3), np.int64)).dtype == np.uint16
+    with pytest.raises(ValueError, match="valid must have dtype bool"):
+        check_mask("valid", np.ones((3, 3), np.uint8))
+    with pytest.raises(ValueError, match="rho has 1 non-finite"):
+        check_map("rho", np.array([[0.0, np.nan]]))
+    with pytest.raises(ValueError, match=r"a \(3, 3\), b \(3, 4\)"):
+        check_same_shape(a=np.zeros((3, 3)), b=np.zeros((3, 4, 2)))
+    assert check_same_shape(a=np.zeros((3, 4)), b=np.zeros((3, 4, 2))) == (3, 4)

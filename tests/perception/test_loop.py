@@ -1,0 +1,233 @@
+"""The whole NudgeSeg loop on a MuJoCo-free fake robot (Sec. II), plus the fake itself."""
+
+from __future__ import annotations
+
+import ast
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+from fake_robot import FakeRobot
+
+import nudgeseg.perception as perception
+import nudgeseg.perception.loop as loop_module
+from nudgeseg.perception.cluster import MotionSegmentation
+from nudgeseg.perception.flow import DISConfig, DISFlow, FlowResult
+from nudgeseg.perception.loop import LoopHooks, NudgeSegConfig, run_nudgeseg
+from nudgeseg.perception.masks import iou_matrix, mean_iou
+from nudgeseg.perception.pile import PileConfig
+from nudgeseg.perception.policy import PolicyConfig
+from nudgeseg.robot.interface import Frame, Robot
+
+# The fake sees the table at 1000 px/m. Its blobs are ~50 px across, so nudges of 12 mm
+# (objects move ~8 px) keep the flow within what DIS tracks for small objects, and a
+# 15 mm camera step gives ~7 px of parallax at the pile's outline. DIS "medium": on
+# these 240 x 320 frames "ultrafast" and "fast" err by ~1.2 px (median) on a moved
+# blob against 0.2 px for "medium", and "ultrafast" rarely finds the pile at all.
+FAKE_CONFIG = NudgeSegConfig(
+    camera_translation_m=(0.015, 0.0, 0.0),
+    pile=PileConfig(border_px=12),
+    first_nudge_distance_m=0.012,
+    policy=PolicyConfig(distance_m=0.012, boundary_offset_px=4.0),
+    max_nudges=15,
+)
+
+
+def _flow() -> DISFlow:
+    return DISFlow(DISConfig(preset="medium"))
+
+
+# ------------------------------------------------------------------ the fake robot
+
+
+def test_fake_robot_is_a_robot_and_is_deterministic() -> None:
+    a, b = FakeRobot(n_blobs=3, seed=5), FakeRobot(n_blobs=3, seed=5)
+    assert isinstance(a, Robot)
+    fa, fb = a.observe(), b.observe()
+    np.testing.assert_array_equal(fa.image, fb.image)
+    assert fa.image.shape == (240, 320) and fa.image.dtype == np.uint8
+    gt = a.labels()
+    assert set(np.unique(gt)) == {0, 1, 2, 3}
+    f1 = a.move_camera(np.array([0.01, 0.0, 0.0]))
+    assert f1.index == fa.index + 1
+    assert not np.array_equal(f1.image, fa.image)
+
+
+def test_fake_robot_nudge_moves_the_contacted_blob_along_the_push() -> None:
+    robot = FakeRobot(n_blobs=1, seed=5)
+    blob = robot.blobs[0]
+    centre = robot._blob_image_centre(blob).copy()
+    d = np.array([1.0, 0.0])
+    start = centre - (max(blob.axes) + 5.0) * d
+    report = robot.nudge(start, d, 0.015)
+    assert report.contact and robot.nudges[-1]["hit"] == 0
+    moved = robot._blob_image_centre(blob) - centre
+    # 15 px of push minus the gap of 5 px or a little more (the tool has a 2 px radius).
+    assert 8.0 < moved[0] < 13.0 and abs(moved[1]) < 1e-9
+    np.testing.assert_allclose(report.end_world - report.start_world, [0.015, 0.0, 0.0])
+    miss = robot.nudge(np.array([5.0, 5.0]), np.array([0.0, 1.0]), 0.01)
+    assert not miss.contact
+
+
+def test_fake_robot_passes_motion_on_to_touching_blobs() -> None:
+    robot = FakeRobot(n_blobs=2, seed=5)
+    c0, c1 = (robot._blob_image_centre(b).copy() for b in robot.blobs)
+    n = (c1 - c0) / np.linalg.norm(c1 - c0)
+    robot.nudge(c0 - (max(robot.blobs[0].axes) + 4.0) * n, n, 0.015)
+    moves = robot.nudges[-1]["moves"]
+    assert isinstance(moves, dict) and set(moves) == {0, 1}
+    # Pushed head-on, the neighbour takes `transfer` of the motion, along the centre line.
+    np.testing.assert_allclose(moves[1], robot.transfer * (moves[0] @ n) * n, atol=1e-6)
+
+
+# ---------------------------------------------------------------------- the loop
+
+
+@pytest.mark.parametrize(("n_blobs", "seed"), [(3, 0), (4, 1)])
+def test_loop_segments_the_fake_pile(n_blobs: int, seed: int) -> None:
+    robot = FakeRobot(n_blobs=n_blobs, seed=seed)
+    seen: dict[str, int] = {"active": 0, "step": 0}
+
+    def on_active(f0, f1, flow_result, pile) -> None:  # type: ignore[no-untyped-def]
+        seen["active"] += 1
+        assert pile.hull.shape == f1.image.shape
+
+    def on_step(record, before, after, flow_result, labels) -> None:  # type: ignore[no-untyped-def]
+        seen["step"] += 1
+        assert after.index > before.index
+        assert labels.dtype == np.uint16
+
+    res = run_nudgeseg(
+        robot, _flow(), config=FAKE_CONFIG, seed=0, hooks=LoopHooks(on_active, on_step)
+    )
+    gt = robot.labels()
+    iou, _, _ = iou_matrix(res.labels, gt)
+    per_blob = iou.max(axis=0)
+    assert mean_iou(res.labels, gt) >= 0.7
+    assert (per_blob >= 0.5).all(), per_blob
+    assert res.termination == "verified"
+    assert 2 <= res.n_nudges <= FAKE_CONFIG.max_nudges
+    assert res.labels.dtype == np.uint16 and res.labels.shape == gt.shape
+    assert res.frame.index == robot.index
+    # Records: one per nudge, the active step first, verification last.
+    assert [s.index for s in res.steps] == list(range(res.n_nudges))
+    assert res.steps[0].kind == "active" and res.steps[0].reason == "first_nudge"
+    assert res.steps[-1].kind == "verification"
+    assert len(res.hypotheses) == len(res.frames) == res.n_nudges
+    np.testing.assert_array_equal(res.hypotheses[-1], res.labels)
+    for s in res.steps:
+        t = s.timings
+        assert min(t.flow_s, t.segmentation_s, t.policy_s, t.propagation_s, t.robot_s) >= 0
+        assert s.n_segments == int(res.hypotheses[s.index].max())
+    assert seen == {"active": 1, "step": res.n_nudges}
+    assert res.history.at(res.steps[-1].index), "every step records its segments"
+
+
+class _ZeroFlow:
+    """Zero flow everywhere, and a rho that is high on a square ring (a 'pile')."""
+
+    name = "zero"
+
+    def estimate(self, reference: Frame, moving: Frame) -> FlowResult:
+        h, w = reference.image.shape
+        rho = np.zeros((h, w), np.float32)
+        rho[60:180, 100:220] = 5.0
+        rho[70:170, 110:210] = 0.0
+        return FlowResult(np.zeros((h, w, 2), np.float32), rho)
+
+
+def test_a_split_on_verification_sends_the_loop_back_to_nudging(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Scripted motion clusters: a pair found as one segment splits when verified."""
+    a = np.zeros((240, 320), bool)
+    b = np.zeros((240, 320), bool)
+    a[80:120, 120:160] = True
+    b[80:120, 160:200] = True
+
+    def lab(*masks: np.ndarray) -> np.ndarray:
+        out = np.zeros((240, 320), np.uint16)
+        for k, m in enumerate(masks, start=1):
+            out[m] = k
+        return out
+
+    script = [lab(a | b), lab(a | b), lab(a, b), lab(a, b), lab(a), lab(b)]
+    calls = iter(script)
+
+    def scripted(reference_image, moving_image, flow, **kwargs) -> MotionSegmentation:  # type: ignore[no-untyped-def]
+        labels = next(calls)
+        return MotionSegmentation(labels, labels > 0, np.zeros_like(flow), np.eye(3))
+
+    monkeypatch.setattr(loop_module, "segment_motion", scripted)
+    config = dataclasses.replace(FAKE_CONFIG, n_compare=1)
+    res = run_nudgeseg(FakeRobot(n_blobs=2, seed=0), _ZeroFlow(), config=config)
+    kinds = [s.kind for s in res.steps]
+    assert kinds == [
+        "active",
+        "interactive",
+        "verification",
+        "interactive",
+        "verification",
+        "verification",
+    ]
+    assert [s.split for s in res.steps] == [False, False, True, False, False, False]
+    assert res.termination == "verified"
+    assert mean_iou(res.labels, lab(a, b)) == 1.0
+    assert [e.action for e in res.history.at(2)] == ["updated", "split"]
+
+
+def test_loop_stops_at_the_nudge_budget() -> None:
+    res = run_nudgeseg(
+        FakeRobot(n_blobs=3, seed=0), _flow(), config=dataclasses.replace(FAKE_CONFIG, max_nudges=3)
+    )
+    assert res.termination == "budget"
+    assert res.n_nudges == 3
+
+
+def test_single_large_nudge_ablation_makes_one_nudge() -> None:
+    config = dataclasses.replace(FAKE_CONFIG, single_large_nudge=True, large_nudge_distance_m=0.02)
+    res = run_nudgeseg(FakeRobot(n_blobs=3, seed=0), _flow(), config=config)
+    assert res.termination == "single_nudge"
+    assert res.n_nudges == 1 and res.steps[0].distance_m == 0.02
+
+
+def test_without_verification_the_loop_stops_at_convergence() -> None:
+    config = dataclasses.replace(FAKE_CONFIG, verification=False)
+    res = run_nudgeseg(FakeRobot(n_blobs=3, seed=0), _flow(), config=config)
+    assert res.termination == "converged"
+    assert all(s.kind != "verification" for s in res.steps)
+    assert res.steps[-1].convergence <= config.tau_converge
+
+
+def test_an_empty_table_has_no_pile() -> None:
+    res = run_nudgeseg(FakeRobot(n_blobs=0, seed=0), _flow(), config=FAKE_CONFIG)
+    assert res.termination == "pile_not_found"
+    assert res.n_nudges == 0 and res.pile is None and not res.labels.any()
+
+
+def test_bad_config_names_the_field() -> None:
+    with pytest.raises(ValueError, match="max_nudges"):
+        NudgeSegConfig(max_nudges=0)
+    with pytest.raises(ValueError, match="camera_translation_m"):
+        NudgeSegConfig(camera_translation_m=(0.0, 0.0, 0.0))
+    with pytest.raises(ValueError, match="n_compare"):
+        NudgeSegConfig(n_compare=0)
+    with pytest.raises(ValueError, match="tau_converge"):
+        NudgeSegConfig(tau_converge=1.0)
+
+
+def test_perception_imports_no_simulator_files_or_argparse() -> None:
+    banned = {"nudgeseg.sim", "mujoco", "argparse"}
+    for path in Path(perception.__file__).parent.glob("*.py"):
+        tree = ast.parse(path.read_text())
+        for node in ast.walk(tree):
+            names: list[str] = []
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.module:
+                names = [node.module]
+            for name in names:
+                assert not any(name == b or name.startswith(b + ".") for b in banned), (
+                    f"{path.name} imports {name}"
+                )

@@ -1,0 +1,267 @@
+"""Tests of mask propagation, Algorithm 1 and hypothesis comparison (Sec. II-B-2, II-C)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from nudgeseg.perception.masks import (
+    MaskConfig,
+    SegmentHistory,
+    iou_matrix,
+    mean_iou,
+    overlap_matrix,
+    refine,
+    refine_hypothesis,
+    relabel_sequential,
+    warp_flow,
+    warp_labels,
+)
+
+H, W = 100, 140
+CFG = MaskConfig(tau_h=0.5, min_area_px=50, open_radius_px=2)
+
+
+def _box(r0: int, r1: int, c0: int, c1: int) -> np.ndarray:
+    m = np.zeros((H, W), bool)
+    m[r0:r1, c0:c1] = True
+    return m
+
+
+def _labels(*masks: np.ndarray) -> np.ndarray:
+    out = np.zeros((H, W), np.uint16)
+    for k, m in enumerate(masks, start=1):
+        out[m] = k
+    return out
+
+
+def _const_flow(dx: float, dy: float) -> np.ndarray:
+    f = np.zeros((H, W, 2), np.float32)
+    f[..., 0], f[..., 1] = dx, dy
+    return f
+
+
+def _iou(a: np.ndarray, b: np.ndarray) -> float:
+    return float((a & b).sum() / (a | b).sum())
+
+
+# ------------------------------------------------------------------------ warping
+
+
+def test_warp_labels_moves_a_square_by_a_known_flow() -> None:
+    labels = _labels(_box(20, 40, 30, 50))
+    out = warp_labels(labels, _const_flow(7.0, -5.0))
+    np.testing.assert_array_equal(out, _labels(_box(15, 35, 37, 57)))
+    assert out.dtype == np.uint16
+    # Sub-pixel flow goes to the nearest pixel.
+    out = warp_labels(labels, _const_flow(2.4, 1.6))
+    np.testing.assert_array_equal(out, _labels(_box(22, 42, 32, 52)))
+
+
+def test_warp_labels_moves_only_by_the_flow_at_each_pixel_and_crops() -> None:
+    a, b = _box(20, 40, 10, 30), _box(20, 40, 60, 80)
+    flow = np.zeros((H, W, 2), np.float32)
+    flow[a] = (-15.0, 0.0)  # a leaves the image on the left
+    out = warp_labels(_labels(a, b), flow)
+    np.testing.assert_array_equal(out == 2, b)
+    np.testing.assert_array_equal(out == 1, _box(20, 40, 0, 15))
+
+
+def test_warp_labels_fills_splatting_holes_of_a_stretching_flow() -> None:
+    labels = _labels(_box(30, 60, 40, 70))
+    cols = np.arange(W, dtype=np.float32)[None, :]
+    flow = np.zeros((H, W, 2), np.float32)
+    flow[..., 0] = 0.3 * (cols - 55.0)  # stretches by 1.3 around u = 55
+    raw = warp_labels(labels, flow, close_radius_px=0)
+    filled = warp_labels(labels, flow, close_radius_px=1)
+    expected = _box(30, 60, int(np.ceil(55 - 1.3 * 15)), int(55 + 1.3 * 15) + 1)
+    assert (raw[expected] == 0).sum() > 50, "splatting alone leaves holes"
+    # Closing fills them, except in the outermost rows (a radius-1 disk is a cross).
+    assert (filled[31:59, 37:73] == 1).all(), "closing fills them"
+    assert _iou(filled == 1, expected) > 0.95
+
+
+def test_warp_flow_puts_each_vector_where_it_points() -> None:
+    flow = _const_flow(3.0, 0.0)
+    moved, valid = warp_flow(flow)
+    assert not valid[:, :3].any() and valid[:, 3:].all()
+    np.testing.assert_array_equal(moved[valid], np.tile([3.0, 0.0], (int(valid.sum()), 1)))
+
+
+# ------------------------------------------------------------------- comparisons
+
+
+def test_mean_iou_identical_disjoint_permuted_and_extra() -> None:
+    a, b, c = _box(10, 30, 10, 30), _box(10, 30, 50, 70), _box(60, 90, 10, 40)
+    h1 = _labels(a, b)
+    assert mean_iou(h1, h1) == 1.0
+    assert mean_iou(h1, _labels(c)) == 0.0
+    assert mean_iou(h1, _labels(b, a)) == 1.0  # label values do not matter
+    assert mean_iou(h1, _labels(a, b, c)) == pytest.approx(2.0 / 3.0)  # extra segment = 0
+    empty = np.zeros((H, W), np.uint16)
+    assert mean_iou(empty, empty) == 1.0 and mean_iou(h1, empty) == 0.0
+    shifted = _labels(_box(10, 30, 15, 35))
+    assert mean_iou(_labels(a), shifted) == pytest.approx(300 / 500)
+    iou, la, lb = iou_matrix(h1, _labels(b))
+    assert (la, lb) == ([1, 2], [1]) and iou[1, 0] == 1.0 and iou[0, 0] == 0.0
+
+
+def test_overlap_is_relative_to_the_smaller_mask() -> None:
+    big, small = _box(10, 50, 10, 50), _box(20, 30, 20, 30)
+    ov, _, _ = overlap_matrix(_labels(big), _labels(small))
+    assert ov[0, 0] == 1.0
+
+
+def test_relabel_sequential_keeps_order() -> None:
+    labels = np.zeros((H, W), np.uint16)
+    labels[:5], labels[10:15], labels[20:25] = 7, 3, 12
+    out = relabel_sequential(labels)
+    assert set(np.unique(out)) == {0, 1, 2, 3}
+    assert out[0, 0] == 2 and out[10, 0] == 1 and out[20, 0] == 3
+
+
+# ------------------------------------------------------------------- Algorithm 1
+
+
+def test_matching_cluster_updates_the_segment() -> None:
+    old = _box(20, 50, 20, 50)
+    new = _box(22, 52, 22, 52)  # the same object, measured again after it moved
+    ref = refine_hypothesis(_labels(old), _labels(new), config=CFG, step=3)
+    np.testing.assert_array_equal(ref.labels == 1, new)  # the 2-px rim is opened away
+    (e,) = ref.events
+    assert (e.action, e.parents, e.cluster, e.step, e.area) == ("updated", (1,), 1, 3, 900)
+
+
+def test_uncovered_part_that_did_not_move_is_split_off() -> None:
+    left, right = _box(20, 50, 20, 50), _box(20, 50, 50, 80)
+    propagated = _labels(left | right)  # an under-segmented pair
+    clusters = _labels(left)  # the next nudge moved only the left object
+    ref = refine_hypothesis(propagated, clusters, config=CFG)
+    assert ref.labels.max() == 2
+    np.testing.assert_array_equal(ref.labels == 1, left)
+    # The remainder is opened (radius 2), which only rounds its four corners.
+    assert ((ref.labels == 2) <= right).all() and (right & (ref.labels != 2)).sum() <= 12
+    assert [(e.action, e.parents) for e in ref.events] == [("updated", (1,)), ("split", (1,))]
+
+    # With the flow: the left object moved 6 px, the right one not at all -> split too.
+    flow = np.zeros((H, W, 2), np.float32)
+    flow[left] = (6.0, 0.0)
+    out = refine(propagated, clusters, config=CFG, flow=flow)
+    assert out.max() == 2 and _iou(out == 2, right) > 0.98
+
+
+def test_uncovered_part_that_moved_with_the_cluster_stays() -> None:
+    left, right = _box(20, 50, 20, 50), _box(20, 50, 50, 80)
+    hole = _box(30, 36, 30, 36)
+    flow = np.zeros((H, W, 2), np.float32)
+    flow[left | right] = (6.0, 0.0)
+    # The clustering caught only the left part (with a hole) of an object that moved whole.
+    out = refine(_labels(left | right), _labels(left & ~hole), config=CFG, flow=flow)
+    assert out.max() == 1
+    np.testing.assert_array_equal(out == 1, left | right)
+
+
+def test_cluster_overlapping_nothing_is_new_and_untouched_segments_are_kept() -> None:
+    old_a, old_b = _box(10, 40, 10, 40), _box(60, 90, 10, 40)
+    fresh = _box(20, 50, 90, 120)
+    ref = refine_hypothesis(_labels(old_a, old_b), _labels(fresh), config=CFG)
+    np.testing.assert_array_equal(ref.labels == 1, old_a)
+    np.testing.assert_array_equal(ref.labels == 2, old_b)
+    np.testing.assert_array_equal(ref.labels == 3, fresh)
+    assert [e.action for e in ref.events] == ["kept", "kept", "created"]
+    assert ref.events[2].parents == ()
+
+
+def test_weak_overlap_creates_a_segment_that_takes_its_pixels() -> None:
+    old = _box(20, 50, 20, 50)
+    fresh = _box(20, 50, 44, 80)  # overlaps old by 6/30 of the smaller mask < τ_H
+    ref = refine_hypothesis(_labels(old), _labels(fresh), config=CFG)
+    np.testing.assert_array_equal(ref.labels == 1, old & ~fresh)
+    np.testing.assert_array_equal(ref.labels == 2, fresh)
+    assert [e.action for e in ref.events] == ["kept", "created"]
+
+
+def test_cluster_spanning_two_known_segments_does_not_merge_them() -> None:
+    a, b = _box(20, 50, 20, 50), _box(20, 50, 50, 80)
+    cluster = _box(18, 52, 18, 82)  # both pushed together this time
+    ref = refine_hypothesis(_labels(a, b), _labels(cluster), config=CFG)
+    assert ref.labels.max() == 2
+    # Each keeps its own pixels plus the cluster's pixels nearest to it.
+    assert (ref.labels[a] == 1).all() and (ref.labels[b] == 2).all()
+    assert _iou(ref.labels == 1, a) > 0.8 and _iou(ref.labels == 2, b) > 0.8
+    assert ((ref.labels > 0) == cluster).all()
+    assert [(e.action, e.parents) for e in ref.events] == [("updated", (1,)), ("updated", (2,))]
+
+
+def test_cluster_does_not_absorb_a_solid_part_of_another_segment() -> None:
+    a, b, c = _box(20, 50, 10, 40), _box(20, 50, 40, 70), _box(20, 50, 70, 100)
+    # Segment 2 is an under-segmented pair b + c; the nudge moved a and b together.
+    ref = refine_hypothesis(_labels(a, b | c), _labels(a | b), config=CFG)
+    assert ref.labels.max() == 3
+    assert _iou(ref.labels == 1, a) == 1.0
+    assert _iou(ref.labels == 2, b) == 1.0
+    assert _iou(ref.labels == 3, c) > 0.98  # opened remainder: rounded corners only
+    assert [(e.action, e.parents) for e in ref.events] == [
+        ("updated", (1,)),
+        ("updated", (2,)),
+        ("split", (2,)),
+    ]
+
+
+def test_two_clusters_in_one_segment_split_it() -> None:
+    left, right = _box(20, 50, 20, 50), _box(20, 50, 50, 80)
+    ref = refine_hypothesis(_labels(left | right), _labels(left, right), config=CFG)
+    assert ref.labels.max() == 2
+    assert sorted(e.action for e in ref.events) == ["split", "updated"]
+    assert all(e.parents == (1,) for e in ref.events)
+
+
+def test_small_clusters_and_remainders_are_dropped() -> None:
+    old = _box(20, 50, 20, 50)
+    speck = _box(70, 75, 100, 105)  # 25 px < min_area_px
+    out = refine(_labels(old), _labels(speck), config=CFG)
+    np.testing.assert_array_equal(out, _labels(old))
+
+
+def test_history_follows_a_segment_to_the_step_that_created_it() -> None:
+    history = SegmentHistory()
+    left, right = _box(20, 50, 20, 50), _box(20, 50, 50, 80)
+    empty = np.zeros((H, W), np.uint16)
+    r0 = refine_hypothesis(empty, _labels(left | right), config=CFG, step=0)
+    r1 = refine_hypothesis(r0.labels, _labels(left), config=CFG, step=1)
+    history.add(r0.events)
+    history.add(r1.events)
+    assert [e.action for e in history.at(1)] == ["updated", "split"]
+    origin = history.origin(1, 2)
+    assert origin is not None and (origin.step, origin.action) == (0, "created")
+    assert history.origin(1, 99) is None
+
+
+@pytest.mark.parametrize(
+    ("propagated", "clusters", "name"),
+    [
+        (np.zeros((H, W), np.uint16), np.zeros((H, W + 1), np.uint16), "new_clusters"),
+        (-np.ones((H, W), np.int32), np.zeros((H, W), np.uint16), "propagated"),
+        (np.zeros((H, W), np.float32), np.zeros((H, W), np.uint16), "propagated"),
+        (np.zeros((H, W, 1), np.uint16), np.zeros((H, W), np.uint16), "propagated"),
+    ],
+)
+def test_refine_bad_inputs_name_the_argument(propagated, clusters, name) -> None:  # type: ignore[no-untyped-def]
+    with pytest.raises(ValueError, match=name):
+        refine(propagated, clusters)
+
+
+def test_other_bad_inputs_name_the_argument() -> None:
+    labels = _labels(_box(20, 50, 20, 50))
+    bad_flow = _const_flow(1.0, 0.0)
+    bad_flow[5, 5, 0] = np.nan
+    with pytest.raises(ValueError, match="flow"):
+        warp_labels(labels, bad_flow)
+    with pytest.raises(ValueError, match="flow"):
+        warp_labels(labels, np.zeros((H, W, 3), np.float32))
+    with pytest.raises(ValueError, match="flow"):
+        refine(labels, labels, flow=bad_flow)
+    with pytest.raises(ValueError, match="labels_b"):
+        mean_iou(labels, labels[:-1])
+    with pytest.raises(ValueError, match="tau_h"):
+        MaskConfig(tau_h=1.5)
