@@ -147,7 +147,8 @@ def test_oracle_flow_calls_lookup_with_indices_and_flags_invalid() -> None:
     res = oracle.estimate(frame(img, 4), frame(img, 7))
     assert calls == [(4, 7)]
     assert isinstance(res, FlowResult)
-    assert np.all(res.flow[:, :10] == 0) and np.all(res.flow[:, 10:] == 3.0)
+    # The flow is passed through (invalid pixels keep their true motion); rho flags them.
+    assert np.all(res.flow == 3.0)
     assert np.all(res.uncertainty[:, :10] == 50.0) and np.all(res.uncertainty[:, 10:] == 0.0)
 
 

@@ -250,7 +250,7 @@ def write_trial(outcome: TrialOutcome, rec: _Recorder, out: Path) -> None:
         f0, f1, fl, pile = rec.active
         rho = viz.colormap(fl.uncertainty)
         hull = viz.overlay(
-            f0.image,
+            f1.image,
             pile.hull.astype(np.uint16),
             alpha=0.25,
             arrow=(pile.first_point, pile.first_direction),

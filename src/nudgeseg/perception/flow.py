@@ -268,10 +268,11 @@ class OracleFlow:
     ``index`` fields. A method that uses it is an oracle variant and must be named so.
 
     Pixels the ground truth marks invalid (occluded in frame j, or leaving the image)
-    have no true correspondence: their flow is set to 0 and their rho to
-    ``invalid_uncertainty``; valid pixels get rho 0. Occlusion is exactly what rho is
-    meant to flag (Sec. II-A), so this is the ideal rho in the same sense the flow is
-    the ideal flow.
+    have no visible correspondence: their rho is ``invalid_uncertainty`` and valid pixels
+    get rho 0. Occlusion is exactly what rho is meant to flag (Sec. II-A), so this is the
+    ideal rho in the same sense the flow is the ideal flow. Their flow is kept as the
+    lookup gives it (the simulator's is the point's true motion), so that callers can
+    tell a pixel leaving the view (its flow points outside) from an occluded one.
     """
 
     name = "oracle"
@@ -289,13 +290,13 @@ class OracleFlow:
 
         Returns
         -------
-        :class:`FlowResult`; flow (H, W, 2) float32 pixels with 0 at invalid pixels, rho
+        :class:`FlowResult`; flow (H, W, 2) float32 pixels as the lookup gives it, rho
         (H, W) float32: 0 where valid, ``invalid_uncertainty`` where invalid.
         """
         flow, valid = self.lookup(reference.index, moving.index)
         shape = reference.image.shape
         valid = check_mask("valid (from lookup)", np.asarray(valid), shape)
-        flow = check_flow("flow (from lookup)", np.where(valid[..., None], flow, 0.0), shape)
+        flow = check_flow("flow (from lookup)", flow, shape)
         rho = np.where(valid, 0.0, self.invalid_uncertainty).astype(np.float32)
         return FlowResult(flow=flow, uncertainty=rho)
 

@@ -321,7 +321,7 @@ class _Run:
         return record
 
 
-def _rho_in_view(result: FlowResult, *, margin_px: float = 12.0) -> NDArray[np.float32]:
+def _rho_in_view(result: FlowResult, *, margin_px: float = 16.0) -> NDArray[np.float32]:
     """ρ with the pixels whose flow leaves the other view set to zero.
 
     A pixel whose flow points out of the image, or to within ``margin_px`` (about one
@@ -335,6 +335,9 @@ def _rho_in_view(result: FlowResult, *, margin_px: float = 12.0) -> NDArray[np.f
     vs = np.arange(h, dtype=np.float32)[:, None] + flow[..., 1]
     inside = (us >= margin_px) & (us <= w - 1 - margin_px)
     inside &= (vs >= margin_px) & (vs <= h - 1 - margin_px)
+    # The pixels near the reference image's own border have no full patch either.
+    m = int(np.ceil(margin_px))
+    inside[:m], inside[-m:], inside[:, :m], inside[:, -m:] = False, False, False, False
     return np.where(inside, rho, 0.0).astype(np.float32)
 
 

@@ -88,8 +88,9 @@ class Robot(Protocol):
         distance_m: float,
     ) -> NudgeReport:
         """Push the tool from image point ``point_px`` (u, v) along the image direction
-        ``direction_px`` for ``distance_m`` metres on the table, retract, leave the view,
-        and take a frame from the viewing pose."""
+        ``direction_px``, ``distance_m`` metres on the table beyond the first contact (a
+        robot without contact sensing pushes ``distance_m`` from the start), retract,
+        leave the view, and take a frame from the viewing pose."""
         ...
 
 

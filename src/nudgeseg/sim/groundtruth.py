@@ -37,6 +37,9 @@ def ground_truth_flow(
 ) -> tuple[NDArray[np.float32], NDArray[np.bool_]]:
     """Flow ``(H, W, 2)`` float32 ``(dx, dy)`` from ``src`` to ``dst`` and its validity.
 
+    The flow is the true image motion of every pixel that sees a surface (0 where it sees
+    nothing); ``valid`` marks the pixels whose point is visible in ``dst`` too.
+
     Parameters
     ----------
     src, dst : ground truth of the two frames.
@@ -77,5 +80,7 @@ def ground_truth_flow(
     visible = np.abs(dz - zj) < depth_tol_m + depth_tol_rel * zj
     same = dst.labels[vi, ui] == src.labels
     valid = inside & visible & same
-    flow[~valid] = 0.0
+    # The geometric flow is kept where the point is hidden or leaves the view in j (it is
+    # still the point's true motion); only pixels that see no surface get 0.
+    flow[~finite] = 0.0
     return flow, valid

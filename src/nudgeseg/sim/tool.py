@@ -30,7 +30,7 @@ class ToolConfig:
     ki: float = 2000.0  # integral gain, N/(m s)
     kd: float = 80.0  # derivative gain on tip velocity, N s/m
     force_limit_n: float = 25.0  # per-axis motor force limit, N
-    speed_m_s: float = 0.12  # set-point speed along the push and when descending, m/s
+    speed_m_s: float = 0.04  # set-point speed along the push and when descending, m/s
     push_height_m: float = 0.012  # tip height above the table during the push, m
     approach_height_m: float = 0.16  # height of free-space transit above the table, m
     settle_s: float = 0.2  # time to hold at the end of each segment, s
@@ -38,6 +38,9 @@ class ToolConfig:
     hover_frequency_hz: float = 1.3  # its dominant frequency, Hz
     max_descents: int = 6  # tries to find free table space before the push start
     backoff_m: float = 0.01  # how far to retreat against the push when blocked, m
+    # A nudge's distance counts from the first contact: the probe advances up to this far
+    # to find the object (an image point lifted to the table lies behind what it sees).
+    max_approach_m: float = 0.06
 
     def validate(self) -> None:
         """Raise ValueError naming the first bad value."""
@@ -92,31 +95,50 @@ class PIDServo:
             return np.zeros(3)
         return a / 3.0 * np.sin(2 * np.pi * self._freq * t + self._phase).sum(axis=1)
 
-    def track(
-        self, path: NDArray[np.float64], *, watch_contact: bool = False
-    ) -> tuple[float, bool]:
-        """Follow set-points ``path`` (N, 3), one per physics step, then hold the last one
-        for ``settle_s``. Returns the RMS tracking error and whether the tool touched
-        anything."""
+    def step_towards(self, target: NDArray[np.float64]) -> None:
+        """One physics step of the PID law towards set-point ``target`` (3,)."""
         w, cfg = self.world, self.config
         dt = w.config.timestep_s
-        hold = int(round(cfg.settle_s / dt))
+        e = target + self._disturbance(w.time) - w.tool_tip()
+        self._integral = np.clip(self._integral + e * dt, -0.01, 0.01)
+        f = cfg.kp * e + cfg.ki * self._integral - cfg.kd * w.tool_velocity()
+        w.set_tool_force(np.clip(f, -cfg.force_limit_n, cfg.force_limit_n))
+        w.step()
+
+    def track(self, path: NDArray[np.float64]) -> float:
+        """Follow set-points ``path`` (N, 3), one per physics step, then hold the last one
+        for ``settle_s``. Returns the RMS tracking error along the path."""
+        w, cfg = self.world, self.config
+        hold = int(round(cfg.settle_s / w.config.timestep_s))
         errs = []
-        touched = False
-        targets = np.concatenate([path, np.repeat(path[-1:], hold, axis=0)])
-        for n, target in enumerate(targets):
-            sp = target + self._disturbance(w.time)
-            e = sp - w.tool_tip()
-            self._integral = np.clip(self._integral + e * dt, -0.01, 0.01)
-            f = cfg.kp * e + cfg.ki * self._integral - cfg.kd * w.tool_velocity()
-            w.set_tool_force(np.clip(f, -cfg.force_limit_n, cfg.force_limit_n))
-            w.step()
-            if n < len(path):
-                errs.append(float(np.linalg.norm(target - w.tool_tip())))
-                if watch_contact and not touched:
-                    touched = w.tool_in_contact()
+        for target in path:
+            self.step_towards(target)
+            errs.append(float(np.linalg.norm(target - w.tool_tip())))
+        for _ in range(hold):
+            self.step_towards(path[-1])
         w.set_tool_force(np.zeros(3))
-        return (float(np.sqrt(np.mean(np.square(errs)))) if errs else 0.0), touched
+        return float(np.sqrt(np.mean(np.square(errs)))) if errs else 0.0
+
+    def push(
+        self, start: NDArray[np.float64], d: NDArray[np.float64], distance_m: float
+    ) -> tuple[float, bool]:
+        """Advance the set-point from ``start`` along unit ``d``; once the probe touches an
+        object, push ``distance_m`` further and stop. Without contact the set-point stops
+        after ``max_approach_m + distance_m``. Returns RMS tracking error and contact."""
+        w, cfg = self.world, self.config
+        step = cfg.speed_m_s * w.config.timestep_s
+        travel_end = cfg.max_approach_m + distance_m
+        s, touched, errs = 0.0, False, []
+        while s < travel_end:
+            s = min(s + step, travel_end)
+            target = start + s * d
+            self.step_towards(target)
+            errs.append(float(np.linalg.norm(target - w.tool_tip())))
+            if not touched and w.tool_in_contact():
+                touched = True
+                travel_end = min(travel_end, s + distance_m)
+        self.track((start + s * d)[None])
+        return float(np.sqrt(np.mean(np.square(errs)))), touched
 
 
 def _line(
@@ -136,7 +158,8 @@ def nudge(
     config: ToolConfig,
     rng: np.random.Generator,
 ) -> PushResult:
-    """Push from table point ``start_xy`` along unit ``direction_xy`` for ``distance_m``.
+    """Push from table point ``start_xy`` along unit ``direction_xy``: advance until the
+    probe touches an object (at most ``max_approach_m``), then ``distance_m`` further.
 
     If the probe cannot reach the push height at the start (it lands on an object,
     because an image point lifted to the table lies behind what it sees), it lifts and
@@ -160,8 +183,7 @@ def nudge(
         if abs(world.tool_tip()[2] - cfg.push_height_m) < 0.004:
             break
         start = start - cfg.backoff_m * d
-    end_target = start + distance_m * d
-    rms, touched = servo.track(_line(start, end_target, cfg.speed_m_s, dt), watch_contact=True)
+    rms, touched = servo.push(start, d, distance_m)
     end = world.tool_tip()
     lift = end + np.array([0.0, 0.0, cfg.approach_height_m])
     servo.track(_line(end, lift, 2 * cfg.speed_m_s, dt))

@@ -94,6 +94,7 @@ class WorldConfig:
     settle_surface_vel: float = 0.005  # ... and this rotational surface speed, m/s
     settle_max_s: float = 4.0  # a pile that is not at rest after this long is a fault, s
     drop_interval_s: float = 0.35  # simulated time between dropping two objects, s
+    sleep_tolerance: float = 0.01  # MuJoCo's sleep threshold on body velocity (0 = never)
     max_penetration_m: float = 0.002  # deeper initial contact is a fault, metres
     shadows: bool = True  # the key light casts shadows
     shadow_size: int = 1024  # shadow-map size, texels
@@ -178,6 +179,11 @@ def build_spec(groups: list[ObjectGroup], config: WorldConfig) -> mujoco.MjSpec:
     spec.modelname = "nudgeseg_tabletop"
     spec.option.timestep = config.timestep_s
     spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+    # Resting objects sleep until something touches them. Without it MuJoCo's soft
+    # contacts let a settled pile creep by 1-4 mm/s, which a camera sees as motion
+    # (several pixels between two frames) although nothing was nudged.
+    spec.option.enableflags |= mujoco.mjtEnableBit.mjENBL_SLEEP
+    spec.option.sleep_tolerance = config.sleep_tolerance
     cam = config.camera
     spec.visual.global_.offwidth = max(cam.width, 64)
     spec.visual.global_.offheight = max(cam.height, 64)
@@ -222,7 +228,10 @@ def build_spec(groups: list[ObjectGroup], config: WorldConfig) -> mujoco.MjSpec:
         cutoff=60.0,
         exponent=1.0,
     )
-    spec.worldbody.add_camera(name="view", fovy=cam.intrinsics.vfov_deg)
+    # The camera rides a mocap body: world-body cameras are static (and with sleeping
+    # enabled MuJoCo does not recompute them), a mocap body is moved by setting its pose.
+    rig = spec.worldbody.add_body(name="camera_rig", mocap=True)
+    rig.add_camera(name="view", fovy=cam.intrinsics.vfov_deg)
 
     tool = spec.worldbody.add_body(name=TOOL_NAME, pos=[0.0, 0.0, 0.0], gravcomp=1.0)
     for axis, name in zip(np.eye(3), "xyz", strict=True):
@@ -329,6 +338,7 @@ class TabletopWorld:
         self._tool_act = np.array([m.actuator(f"tool_motor_{a}").id for a in "xyz"])
         self._tool_geom = m.geom("tool_probe").id
         self._cam_id = m.camera("view").id
+        self._rig = int(m.body_mocapid[m.body("camera_rig").id])
         # geom id -> instance label (0 for table, tool, anything else)
         body_label = np.zeros(m.nbody, dtype=np.uint16)
         body_label[self._body_ids] = np.arange(1, len(groups) + 1, dtype=np.uint16)
@@ -527,8 +537,8 @@ class TabletopWorld:
         r_mj = pose[:3, :3] @ _CV_TO_MJ
         quat = np.empty(4)
         mujoco.mju_mat2Quat(quat, r_mj.ravel())
-        self.model.cam_pos[self._cam_id] = pose[:3, 3]
-        self.model.cam_quat[self._cam_id] = quat
+        self.data.mocap_pos[self._rig] = pose[:3, 3]
+        self.data.mocap_quat[self._rig] = quat
         mujoco.mj_kinematics(self.model, self.data)
         mujoco.mj_camlight(self.model, self.data)
 
