@@ -1,0 +1,115 @@
+"""Run NudgeSeg trials on TUNING seeds and print per-trial and mean metrics.
+
+Defaults of the method are chosen with this script on seeds 0-99, which no evaluation
+reports (evaluation seeds start at 1000). Config overrides are a JSON object whose keys
+are NudgeSegConfig fields or "component.field" (e.g. "policy.distance_m").
+
+    python benchmarks/tune_nudgeseg.py --objects rocks --seeds 0-4 \
+        --set '{"policy.distance_m": 0.005}' [--flow dis|oracle] [--robot arm|quadrotor]
+        [--workers 2] [--pictures DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import multiprocessing as mp
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor
+from typing import Any
+
+import numpy as np
+
+
+def _config(overrides: dict[str, Any]):  # noqa: ANN202
+    from nudgeseg.perception.loop import NudgeSegConfig
+
+    cfg = NudgeSegConfig()
+    nested: dict[str, dict[str, Any]] = {}
+    for key, value in overrides.items():
+        if "." in key:
+            comp, name = key.split(".", 1)
+            nested.setdefault(comp, {})[name] = value
+        else:
+            cfg = dataclasses.replace(cfg, **{key: value})
+    for comp, kv in nested.items():
+        cfg = dataclasses.replace(cfg, **{comp: dataclasses.replace(getattr(cfg, comp), **kv)})
+    return cfg
+
+
+def _one(job: tuple) -> tuple:
+    seed, args = job
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from nudgeseg.eval.trial import TrialSpec, run_trial
+    from nudgeseg.sim.world import CameraConfig, WorldConfig
+
+    spec = TrialSpec(
+        objects=args.objects,
+        seed=seed,
+        robot=args.robot,
+        flow=args.flow,
+        ycb_dir=args.ycb_dir,
+        world=WorldConfig(camera=CameraConfig(width=args.width, height=args.height)),
+        method=_config(json.loads(args.set)),
+    )
+    t = time.perf_counter()
+    out = os.path.join(args.pictures, f"{args.objects}_{seed}") if args.pictures else None
+    o = run_trial(spec, out=out)
+    s = o.scores
+    return (
+        seed,
+        s.iou,
+        s.dr50,
+        s.dr75,
+        s.iou_s,
+        s.segments,
+        s.objects,
+        o.result.n_nudges,
+        o.result.termination,
+        time.perf_counter() - t,
+    )
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--objects", default="rocks")
+    ap.add_argument("--seeds", default="0-4", help="e.g. 0-4 or 0,3,7 (tuning seeds: < 100)")
+    ap.add_argument("--set", default="{}", help="JSON config overrides")
+    ap.add_argument("--flow", default="dis")
+    ap.add_argument("--robot", default="arm")
+    ap.add_argument("--width", type=int, default=800)
+    ap.add_argument("--height", type=int, default=600)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--pictures", default=None, help="write each trial's pictures under DIR")
+    ap.add_argument(
+        "--ycb-dir", default=os.path.join(os.path.dirname(__file__), "../../shared/data/ycb")
+    )
+    args = ap.parse_args()
+    if "-" in args.seeds:
+        a, b = (int(x) for x in args.seeds.split("-"))
+        seeds = list(range(a, b + 1))
+    else:
+        seeds = [int(x) for x in args.seeds.split(",")]
+    if max(seeds) >= 1000:
+        raise SystemExit("seeds >= 1000 are evaluation seeds; tune on seeds < 100")
+    ctx = mp.get_context("spawn")
+    with ProcessPoolExecutor(args.workers, mp_context=ctx) as ex:
+        rows = list(ex.map(_one, [(s, args) for s in seeds]))
+    print("seed   iou  dr50  dr75 iou_s segs objs nudges termination seconds")
+    for r in rows:
+        print(
+            f"{r[0]:4d} {r[1]:5.3f} {r[2]:5.2f} {r[3]:5.2f} {r[4]:5.3f} {r[5]:4d} {r[6]:4d} "
+            f"{r[7]:6d} {r[8]:11s} {r[9]:6.1f}"
+        )
+    a = np.array([r[1:5] for r in rows], dtype=float)
+    m = np.nanmean(a, axis=0)
+    print(
+        f"MEAN iou {m[0]:.3f} dr50 {m[1]:.3f} dr75 {m[2]:.3f} iou_s {m[3]:.3f} "
+        f"nudges {np.mean([r[7] for r in rows]):.1f}  ({args.objects}, {args.flow}, {args.robot})"
+    )
+
+
+if __name__ == "__main__":
+    main()
