@@ -193,6 +193,10 @@ def build_parser() -> argparse.ArgumentParser:
         else:
             p.set_defaults(out="nudgeseg-demo", seed=3)
         p.set_defaults(func=cmd_run)
+
+    from nudgeseg.eval.cli_eval import add_parsers as add_eval_parsers
+
+    add_eval_parsers(sub)
     return parser
 
 

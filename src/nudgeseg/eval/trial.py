@@ -110,6 +110,7 @@ class TrialOutcome:
     instances: list[str]
     glued: list[bool]
     oracle: SimOracle  # ground truth of every frame the trial took (evaluation only)
+    initial_frame: Frame | None = None  # the view before the first nudge (after the camera move)
 
     def summary(self) -> dict[str, Any]:
         """The ``result.json`` record."""
@@ -218,6 +219,8 @@ def run_trial(
             instances=[g.name for g in world.groups],
             glued=[g.glued for g in world.groups],
             oracle=robot.oracle,
+            # The view before the first nudge: frame 1 (after the camera move).
+            initial_frame=robot.frames[min(1, len(robot.frames) - 1)],
         )
         if out is not None:
             write_trial(outcome, rec, Path(out))

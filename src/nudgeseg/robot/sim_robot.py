@@ -116,6 +116,7 @@ class SimRobot:
         self._rng = np.random.default_rng(seed)
         self._view_pose = world.config.camera.viewing_pose()
         self.oracle = SimOracle(world.intrinsics)
+        self.frames: list[Frame] = []  # every frame taken, in order (frame.index = position)
         self._last_frame: Frame | None = None
 
     @property
@@ -144,6 +145,7 @@ class SimRobot:
         self._last_frame = Frame(
             image, self.intrinsics, self._view_pose.copy(), index, self.world.table
         )
+        self.frames.append(self._last_frame)
         return self._last_frame
 
     def move_camera(

@@ -1,0 +1,191 @@
+"""The report: statistics with known answers, and a small evaluation end to end."""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from nudgeseg.eval.methods import EvalSettings, NoiseSetting
+from nudgeseg.eval.report import (
+    PAPER_TABLE_I,
+    PAPER_TABLE_II,
+    PAPER_TABLE_III,
+    mean_ci,
+    write_report,
+)
+from nudgeseg.eval.runner import RESULTS_NAME, Block, ResultsFile, row_key, run_eval
+from nudgeseg.perception.loop import NudgeSegConfig
+from nudgeseg.sim.world import CameraConfig, WorldConfig
+
+
+def test_mean_ci_known_answers() -> None:
+    # n = 4, mean 2.5, s = sqrt(5/3); t_{0.975, 3} = 3.182446...
+    st = mean_ci([1.0, 2.0, 3.0, 4.0])
+    assert st.n == 4 and st.mean == pytest.approx(2.5)
+    assert st.ci == pytest.approx(3.182446305 * math.sqrt(5.0 / 3.0) / 2.0, rel=1e-6)
+    assert st.format(digits=2) == "2.50 ± 2.05"
+    # Undefined values (None, NaN: IoU_s of a trial that found nothing) are left out.
+    st = mean_ci([0.5, None, float("nan")])
+    assert (st.n, st.mean) == (1, 0.5) and math.isnan(st.ci) and st.format() == "0.50"
+    assert mean_ci([]).format() == "–"
+    # Constant values: zero width.
+    assert mean_ci([0.7] * 5).ci == pytest.approx(0.0)
+    assert mean_ci([0.2, 0.4]).format(scale=100, digits=1) == "30.0 ± 127.1"
+
+
+def test_paper_numbers_are_the_papers() -> None:
+    # A few cells read off the paper's LaTeX (Tables I-III), to catch typos in the constants.
+    assert PAPER_TABLE_I["ycb"] == {"N": "5-9", "N_avg": 6.3}
+    assert PAPER_TABLE_II["iou"]["rocks"] == (0.87, 0.63, 0.16, 0.17, 0.11, 0.13)
+    assert PAPER_TABLE_II["dr50"]["ycb-attached"][0] == 82.0
+    assert PAPER_TABLE_II["dr75"]["grassmoss"] == (86.3, 64.4, 10.1, 9.9, 7.4, 6.3)
+    assert PAPER_TABLE_II["iou_s"]["ycb"][2] == 0.96
+    assert PAPER_TABLE_III["dr75"]["A30"] == 17 and PAPER_TABLE_III["iou"]["M10"] == 0.70
+    for block in PAPER_TABLE_II.values():
+        assert set(block) == set(PAPER_TABLE_I) and {len(v) for v in block.values()} == {6}
+
+
+def _row(seq: str, trial: int, method: str, iou: float | None, **kw: object) -> dict[str, object]:
+    base: dict[str, object] = {
+        "sequence": seq,
+        "trial": trial,
+        "seed": 1000 + trial,
+        "method": method,
+        "noise": "none",
+        "status": "ok",
+        "iou": iou,
+        "dr50": 1.0,
+        "dr75": 0.5,
+        "iou_s": iou,
+        "nudges": 4,
+        "count": 6,
+        "seconds": 1.0,
+        "metrics": {"overlap_f": 0.25},
+        "trial_dir": "",
+    }
+    base.update(kw)
+    return base
+
+
+def test_report_of_constructed_results(tmp_path: Path) -> None:
+    rf = ResultsFile(tmp_path / RESULTS_NAME)
+    rf.append(
+        [
+            _row("rocks", 0, "nudgeseg", 0.2),
+            _row("rocks", 1, "nudgeseg", 0.4, nudges=6),
+            _row("rocks", 2, "nudgeseg", None, status="error", error="RuntimeError: sim fault"),
+            _row("rocks", 0, "passive-fh", 0.1),
+            _row("rocks", 0, "nudgeseg", 0.9, noise="A30"),
+        ]
+    )
+    rf.append([_row("rocks", 0, "passive-fh", 0.3)])  # a retried key: the newest line counts
+    rep = write_report(tmp_path)
+    md = rep.markdown.read_text()
+    table_i = re.search(r"^\| Rocks \| 5-7 \| 5-7 \|.*$", md, flags=re.M)
+    assert table_i is not None
+    # mean N_i 6.0, N_avg (4 + 6) / 2 = 5.0 beside the paper's 5.2, 2 trials + 1 failed.
+    assert "| 6.0 ± 0.0 | 5.0 ± 12.7 | 5.2 | 2 (1 failed) |" in table_i.group(0)
+    iou_ii = md.split("### Table II (a)")[1].split("###")[0]
+    assert "| Rocks | 0.30 ± 1.27 | 0.87 |" in iou_ii  # ours, then the paper's NudgeSeg
+    assert "| 0.30 |" in iou_ii  # passive-fh: the retried line (0.3), not the first (0.1)
+    assert "### Table III: Rocks" in md and "| 0.90 |" in md.split("### Table III")[1]
+    assert "| 25.0 ± 0.0 |" in md  # UOIS overlap F in percent
+    assert "sim fault" in md
+    page = rep.html.read_text()
+    # Gallery: the failure first, then increasing IoU.
+    heads = re.findall(r"<b>rocks trial (\d) \(seed \d+\) · ([a-z-]+)( · noise A30)?</b>", page)
+    assert heads[0] == ("2", "nudgeseg", "")
+    assert heads[1:] == [
+        ("0", "nudgeseg", ""),
+        ("0", "passive-fh", ""),
+        ("1", "nudgeseg", ""),
+        ("0", "nudgeseg", " · noise A30"),
+    ]
+    assert (tmp_path / "plots" / "noise_rocks.png").is_file()
+    with pytest.raises(ValueError, match="results.jsonl"):
+        write_report(tmp_path / "plots")
+
+
+def test_small_evaluation_end_to_end(tmp_path: Path) -> None:
+    """Two sequences, two trials, two methods (plus one noisy setting), small images,
+    two worker processes; the report holds Tables I-III and the gallery its trials."""
+    settings = EvalSettings(
+        world=WorldConfig(camera=CameraConfig(width=160, height=120)),
+        method=NudgeSegConfig(max_nudges=3),
+    )
+    blocks = [
+        Block(("rocks", "grassmoss"), ("nudgeseg", "passive-fh")),
+        Block(("grassmoss",), ("nudgeseg",), (NoiseSetting(eps_angle_deg=30.0),)),
+    ]
+    summary = run_eval(tmp_path, blocks, trials=2, settings=settings, workers=2, progress=False)
+    assert (summary.planned_keys, summary.written, summary.jobs) == (10, 10, 6)
+    lines = (tmp_path / RESULTS_NAME).read_text().splitlines()
+    rows = [json.loads(x) for x in lines]
+    assert len({row_key(r) for r in rows}) == 10
+    failed = [r["error"] for r in rows if r["status"] != "ok"]
+    assert not failed, failed
+    for r in rows:
+        for field in (
+            "sequence",
+            "trial",
+            "seed",
+            "method",
+            "iou",
+            "dr50",
+            "dr75",
+            "iou_s",
+            "nudges",
+            "seconds",
+        ):
+            assert field in r
+        assert 0.0 <= r["iou"] <= 1.0 and r["seed"] == 1000 + r["trial"]
+        assert (tmp_path / r["trial_dir"] / "final.png").is_file()
+        if r["method"] == "passive-fh":
+            assert r["initial_frame_ok"]
+            assert 0 <= r["best_index"] < r["frames_scored"]
+            # Passive frames: the initial one and one after every nudge of nudgeseg's run.
+            twin = next(
+                x
+                for x in rows
+                if x["method"] == "nudgeseg"
+                and x["noise"] == "none"
+                and x["sequence"] == r["sequence"]
+                and x["trial"] == r["trial"]
+            )
+            assert r["frames_scored"] == twin["nudges"] + 1
+        if r["noise"] == "A30":
+            assert r["eps_angle_deg"] == 30.0 and "@A30" in r["trial_dir"]
+    # The same seed gives the same scene to every method of a trial.
+    counts = {(r["sequence"], r["trial"]): set() for r in rows}
+    for r in rows:
+        counts[(r["sequence"], r["trial"])].add(r["count"])
+    assert all(len(v) == 1 for v in counts.values())
+
+    rep = write_report(tmp_path)
+    md = rep.markdown.read_text()
+    for title in (
+        "Table I",
+        "Table II (a)",
+        "Table II (b)",
+        "Table II (c)",
+        "Table II (d)",
+        "Table III: GrassMoss",
+        "Unseen-object",
+    ):
+        assert f"### {title}" in md, title
+    assert re.search(r"^\| Rocks \|", md, flags=re.M) and re.search(
+        r"^\| GrassMoss \|", md, flags=re.M
+    )
+    assert "paper: NudgeSeg (mono)" in md and "| 0.87 |" in md  # the paper's Rocks IoU
+    assert {p.name for p in rep.plots} >= {"bars_iou.png", "bars_dr50.png", "noise_grassmoss.png"}
+    page = rep.html.read_text()
+    assert page.count("<div class='trial'>") == 10
+    assert page.count("run.gif") >= 10
+    ious = [float(x) for x in re.findall(r"IoU ([0-9.]+) · DR50", page)]
+    assert ious == sorted(ious) and len(ious) == 10
+    assert np.isfinite(ious).all()

@@ -1,0 +1,369 @@
+"""The evaluation runner: planning, the results file, resume after a kill, failures, Ray."""
+
+from __future__ import annotations
+
+import dataclasses
+import fcntl
+import json
+import multiprocessing as mp
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from nudgeseg.eval import methods as methods_module
+from nudgeseg.eval.cli_eval import build_blocks, main
+from nudgeseg.eval.methods import (
+    METHODS,
+    TABLE_III_NOISE,
+    EvalSettings,
+    NoiseSetting,
+    resolve_methods,
+)
+from nudgeseg.eval.runner import (
+    LOCK_NAME,
+    RESULTS_NAME,
+    Block,
+    ResultsFile,
+    all_tables_blocks,
+    plan_jobs,
+    row_key,
+    run_eval,
+)
+from nudgeseg.eval.sequences import EVAL_SEED_BASE, TUNING_SEEDS, resolve_sequence, trial_seed
+from nudgeseg.perception.loop import NudgeSegConfig
+from nudgeseg.sim.world import CameraConfig, WorldConfig
+
+ROOT = Path(__file__).resolve().parents[2]
+SMALL = EvalSettings(
+    world=WorldConfig(camera=CameraConfig(width=160, height=120)),
+    method=NudgeSegConfig(max_nudges=2),
+)
+
+
+# ----------------------------------------------------------------------- no simulation
+
+
+def test_trial_seeds_are_disjoint_from_tuning_seeds() -> None:
+    seeds = [trial_seed(t) for t in range(1000)]
+    assert seeds[0] == EVAL_SEED_BASE and len(set(seeds)) == 1000
+    assert not set(seeds) & set(TUNING_SEEDS)
+    with pytest.raises(ValueError, match="trial index"):
+        trial_seed(-1)
+
+
+def test_sequences_follow_table_i_and_refuse_unknown_names(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    counts = {n: resolve_sequence(n).count_range for n in ("grassmoss", "rocks")}
+    assert counts == {"grassmoss": (5, 8), "rocks": (5, 7)}
+    with pytest.raises(ValueError, match="'legos'"):
+        resolve_sequence("legos")
+    with pytest.raises(ValueError, match="does not exist"):
+        resolve_sequence("./no/such/folder")
+    monkeypatch.delenv("NUDGESEG_YCB_DIR", raising=False)
+    with pytest.raises(ValueError, match="--ycb-dir"):
+        resolve_sequence("ycb")
+
+
+def test_noise_settings_parse_and_name_themselves() -> None:
+    assert [n.key for n in TABLE_III_NOISE] == ["none", "M5", "M10", "M20", "A10", "A20", "A30"]
+    for n in TABLE_III_NOISE:
+        assert NoiseSetting.parse(n.key) == n
+    assert NoiseSetting.parse("M5A10") == NoiseSetting(5.0, 10.0)
+    with pytest.raises(ValueError, match="'X5'"):
+        NoiseSetting.parse("X5")
+    with pytest.raises(ValueError, match="eps_angle_deg"):
+        NoiseSetting(eps_angle_deg=200.0)
+
+
+def test_methods_registry() -> None:
+    assert resolve_methods("nudgeseg, passive-fh,nudgeseg") == ("nudgeseg", "passive-fh")
+    assert resolve_methods("all") == tuple(METHODS)
+    with pytest.raises(ValueError, match="'mask-rcnn'"):
+        resolve_methods("nudgeseg,mask-rcnn")
+    # Each ablation changes exactly what its name says.
+    from nudgeseg.eval.methods import base_spec, method_spec
+
+    base = base_spec(resolve_sequence("rocks"), 3, SMALL, NoiseSetting())
+    assert base.seed == trial_seed(3)
+    assert method_spec("nudgeseg", base) == base
+    assert method_spec("nudgeseg-quadrotor", base).robot == "quadrotor"
+    assert method_spec("oracle-flow", base).flow == "oracle"
+    assert method_spec("single-large-nudge", base).method.single_large_nudge
+    assert method_spec("random-policy", base).method.policy.kind == "random"
+    assert not method_spec("no-propagation", base).method.propagation
+    assert not method_spec("no-verification", base).method.verification
+    with pytest.raises(ValueError, match="passive"):
+        method_spec("passive-fh", base)
+
+
+def test_plan_groups_passive_methods_with_the_nudgeseg_interaction() -> None:
+    blocks = [
+        Block(("rocks",), ("nudgeseg", "oracle-flow", "passive-fh", "passive-ws")),
+        Block(("rocks",), ("nudgeseg", "passive-fh"), (NoiseSetting(eps_angle_deg=10.0),)),
+    ]
+    jobs = plan_jobs(blocks, trials=2, settings=SMALL)
+    got = [(j.trial, j.noise.key, j.methods) for j in jobs]
+    assert got == [
+        (0, "none", ("oracle-flow",)),
+        (0, "none", ("nudgeseg", "passive-fh", "passive-ws")),
+        (0, "A10", ("nudgeseg",)),  # passive methods see no flow: no noisy variant
+        (1, "none", ("oracle-flow",)),
+        (1, "none", ("nudgeseg", "passive-fh", "passive-ws")),
+        (1, "A10", ("nudgeseg",)),
+    ]
+    done = {("rocks", 0, "nudgeseg", "none"), ("rocks", 1, "passive-ws", "none")}
+    jobs = plan_jobs(blocks, trials=[0, 1], settings=SMALL, done=done)
+    got = [(j.trial, j.noise.key, j.methods) for j in jobs]
+    assert (0, "none", ("passive-fh", "passive-ws")) in got
+    assert (1, "none", ("nudgeseg", "passive-fh")) in got
+    keys = [k for j in jobs for k in j.keys]
+    assert len(keys) == len(set(keys)) == 2 * 5 - 2
+    with pytest.raises(ValueError, match="'bogus'"):
+        plan_jobs([Block(("rocks",), ("bogus",))], trials=1, settings=SMALL)
+
+
+def test_all_covers_every_table(ycb_dir: Path) -> None:
+    blocks = all_tables_blocks()
+    settings = dataclasses.replace(SMALL, ycb_dir=str(ycb_dir))
+    keys = {k for j in plan_jobs(blocks, trials=1, settings=settings) for k in j.keys}
+    # Tables I-II: every method on the four sequences; Table III: 6 noisy settings x 2 flows.
+    assert len(keys) == 4 * len(METHODS) + 6 * 2
+    assert ("grassmoss", 0, "oracle-flow", "A30") in keys
+
+
+def test_cli_blocks_and_errors(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    import argparse
+
+    ns = argparse.Namespace(
+        all=False, sequence=["rocks,grassmoss"], methods="nudgeseg", noise="table3"
+    )
+    (b,) = build_blocks(ns)
+    assert b.sequences == ("rocks", "grassmoss") and b.noises == TABLE_III_NOISE
+    ns = argparse.Namespace(all=True, sequence=None, methods="nudgeseg", noise="none")
+    assert [blk.methods for blk in build_blocks(ns)] == [("nudgeseg",), ("nudgeseg",)]
+    never = tmp_path / "never"
+    assert main(["eval", "--sequence", "legos", "--out", str(never)]) == 2
+    assert "unknown sequence 'legos'" in capsys.readouterr().err
+    assert not never.exists()  # bad input creates nothing
+    assert main(["eval", "--sequence", "rocks", "--methods", "mrcnn", "--out", "/x"]) == 2
+    assert "'mrcnn'" in capsys.readouterr().err
+    assert main(["eval", "--out", "/x"]) == 2
+    assert "--sequence" in capsys.readouterr().err
+    assert main(["eval", "--sequence", "ycb", "--ycb-dir", "/no/ycb", "--out", "/x"]) == 2
+    assert "'/no/ycb'" in capsys.readouterr().err
+    assert main(["report", "/no/such/run"]) == 2
+    assert "does not exist" in capsys.readouterr().err
+
+
+def _append_many(path: str, tag: int) -> None:
+    rf = ResultsFile(path)
+    for i in range(100):
+        rf.append(
+            [{"sequence": "s", "trial": i, "method": f"m{tag}", "noise": "none", "x": "y" * 500}]
+        )
+
+
+def test_results_file_appends_whole_lines_and_skips_a_torn_one(tmp_path: Path) -> None:
+    path = tmp_path / RESULTS_NAME
+    rf = ResultsFile(path)
+    rf.append([{"sequence": "s", "trial": 0, "method": "m", "noise": "none", "iou": float("nan")}])
+    with open(path, "a") as f:
+        f.write('{"sequence": "s", "trial": 1, "meth')  # a run killed mid-write
+    rf.append([{"sequence": "s", "trial": 2, "method": "m", "noise": "none", "iou": 0.5}])
+    rows = rf.read()
+    assert [r["trial"] for r in rows] == [0, 2] and rf.skipped_lines == 1
+    assert rows[0]["iou"] is None  # NaN is written as null
+    # Concurrent writers (no MuJoCo here, so fork is safe) never interleave lines.
+    ctx = mp.get_context("fork")
+    procs = [ctx.Process(target=_append_many, args=(str(path), k)) for k in range(3)]
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join()
+    rows = rf.read()
+    assert rf.skipped_lines == 1 and len(rows) == 2 + 300
+    assert len(rf.latest()) == 302
+
+
+# ------------------------------------------------------------------ failures, settings
+
+
+def _boom(spec: Any) -> Any:
+    raise RuntimeError("boom in configure")
+
+
+def test_failed_trials_are_recorded_and_the_run_goes_on(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # nudgeseg fails before simulating anything; its passive riders report why.
+    monkeypatch.setitem(
+        methods_module.METHODS,
+        "nudgeseg",
+        dataclasses.replace(METHODS["nudgeseg"], configure=_boom),
+    )
+    summary = run_eval(
+        tmp_path,
+        [Block(("rocks",), ("nudgeseg", "passive-fh"))],
+        trials=2,
+        settings=SMALL,
+        progress=False,
+    )
+    assert summary.written == summary.failed == 4
+    rows = ResultsFile(tmp_path / RESULTS_NAME).read()
+    assert Counter(r["method"] for r in rows) == {"nudgeseg": 2, "passive-fh": 2}
+    for r in rows:
+        assert r["status"] == "error" and "boom in configure" in r["error"]
+        assert "_boom" in r["traceback"]
+    assert all("interaction" in r["error"] for r in rows if r["method"] == "passive-fh")
+    # A restart skips failed keys; retry_failed runs them again.
+    again = run_eval(
+        tmp_path, [Block(("rocks",), ("nudgeseg",))], trials=2, settings=SMALL, progress=False
+    )
+    assert again.jobs == 0 and again.skipped_keys == 2
+    retry = run_eval(
+        tmp_path,
+        [Block(("rocks",), ("nudgeseg",))],
+        trials=2,
+        settings=SMALL,
+        progress=False,
+        retry_failed=True,
+    )
+    assert retry.jobs == 2
+
+
+def test_a_folder_keeps_one_set_of_settings_and_one_writer(tmp_path: Path) -> None:
+    rf = ResultsFile(tmp_path / RESULTS_NAME)
+    rf.append(
+        [{"sequence": "rocks", "trial": 0, "method": "nudgeseg", "noise": "none", "status": "ok"}]
+    )
+    block = [Block(("rocks",), ("nudgeseg",))]
+    assert run_eval(tmp_path, block, trials=1, settings=SMALL, progress=False).jobs == 0
+    other = dataclasses.replace(SMALL, robot="quadrotor")
+    with pytest.raises(ValueError, match="other settings.*robot"):
+        run_eval(tmp_path, block, trials=1, settings=other, progress=False)
+    # A changed default deep in a config is named, with both values.
+    was = SMALL.method.policy.tau_kappa
+    policy = dataclasses.replace(SMALL.method.policy, tau_kappa=was + 8.0)
+    other = dataclasses.replace(SMALL, method=dataclasses.replace(SMALL.method, policy=policy))
+    named = rf"nudgeseg\.policy\.tau_kappa: {re.escape(repr(was))} -> {re.escape(repr(was + 8.0))}"
+    with pytest.raises(ValueError, match=named):
+        run_eval(tmp_path, block, trials=1, settings=other, progress=False)
+    fd = os.open(tmp_path / LOCK_NAME, os.O_WRONLY | os.O_CREAT)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        with pytest.raises(ValueError, match="another nudgeseg eval"):
+            run_eval(tmp_path, block, trials=1, settings=SMALL, progress=False)
+    finally:
+        os.close(fd)
+
+
+# --------------------------------------------------------------------------- resume
+
+
+def _eval_cmd(out: Path) -> list[str]:
+    return [
+        sys.executable,
+        "-m",
+        "nudgeseg.eval.cli_eval",
+        "eval",
+        "--sequence",
+        "rocks",
+        "--trials",
+        "3",
+        "--methods",
+        "nudgeseg,single-large-nudge",
+        "--width",
+        "160",
+        "--height",
+        "120",
+        "--max-nudges",
+        "2",
+        "--workers",
+        "1",
+        "--out",
+        str(out),
+        "--no-progress",
+        "--no-report",
+    ]
+
+
+def _lines(path: Path) -> list[str]:
+    return path.read_text().splitlines() if path.is_file() else []
+
+
+def test_a_killed_run_resumes_with_every_trial_exactly_once(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    results = out / RESULTS_NAME
+    env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
+    proc = subprocess.Popen(
+        _eval_cmd(out),
+        env=env,
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        start_new_session=True,
+    )
+    deadline = time.monotonic() + 120
+    try:
+        while not _lines(results):
+            assert proc.poll() is None, proc.stdout.read().decode() if proc.stdout else ""
+            assert time.monotonic() < deadline, "no result line within 120 s"
+            time.sleep(0.05)
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+    before = _lines(results)
+    assert 1 <= len(before) < 6, "the run finished before it could be killed"
+    done = subprocess.run(
+        _eval_cmd(out), env=env, cwd=ROOT, capture_output=True, text=True, timeout=300
+    )
+    assert done.returncode == 0, done.stderr
+    assert f"{len(before)} already done" in done.stdout
+    after = _lines(results)
+    assert after[: len(before)] == before  # nothing lost or rewritten
+    keys = Counter(row_key(json.loads(line)) for line in after)
+    expected = {
+        ("rocks", t, m, "none") for t in range(3) for m in ("nudgeseg", "single-large-nudge")
+    }
+    assert set(keys) == expected and set(keys.values()) == {1}
+    assert all(json.loads(line)["status"] == "ok" for line in after)
+
+
+# ------------------------------------------------------------------------------ Ray
+
+
+def test_ray_path_with_a_local_instance(tmp_path: Path) -> None:
+    ray = pytest.importorskip("ray", reason="ray is not installed (pip install ray)")
+    ray.init(
+        num_cpus=1,
+        include_dashboard=False,
+        log_to_driver=False,
+        runtime_env={"env_vars": {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}},
+    )
+    try:
+        summary = run_eval(
+            tmp_path,
+            [Block(("rocks",), ("nudgeseg", "passive-ws"))],
+            trials=1,
+            settings=SMALL,
+            ray_address="local",
+            progress=False,
+        )
+    finally:
+        ray.shutdown()
+    assert summary.written == 2 and summary.failed == 0
+    rows = ResultsFile(tmp_path / RESULTS_NAME).read()
+    assert {r["method"] for r in rows} == {"nudgeseg", "passive-ws"}
+    for r in rows:
+        assert r["pid"] != os.getpid()  # ran in a Ray worker
+        for name in ("first.png", "final.png", "run.gif"):
+            assert (tmp_path / r["trial_dir"] / name).is_file()
