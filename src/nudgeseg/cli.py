@@ -186,7 +186,7 @@ def build_parser() -> argparse.ArgumentParser:
     ):
         p = sub.add_parser(name, help=hlp)
         _add_scene_args(p)
-        p.add_argument("--flow", default="dis", help="flow backend: dis or oracle")
+        p.add_argument("--flow", default="dis", help="flow backend: dis (default), pwc (learned), or oracle (ground truth)")
         p.add_argument("--max-nudges", type=int, default=None, help="nudge budget")
         if name == "run":
             p.add_argument("--out", required=True, help="output folder")
@@ -197,6 +197,9 @@ def build_parser() -> argparse.ArgumentParser:
     from nudgeseg.eval.cli_eval import add_parsers as add_eval_parsers
 
     add_eval_parsers(sub)
+    from nudgeseg.train.cli_flow import add_parsers as add_flow_parsers
+
+    add_flow_parsers(sub)
     return parser
 
 

@@ -160,8 +160,9 @@ def test_registry() -> None:
         make_flow_estimator("oracle")
     oracle = make_flow_estimator("oracle", lookup=lambda i, j: (None, None))
     assert isinstance(oracle, OracleFlow)
+    assert "pwc" in FLOW_BACKENDS
     with pytest.raises(ValueError, match="unknown flow backend"):
-        make_flow_estimator("pwc")
+        make_flow_estimator("raft")
 
 
 def test_dis_config_rejects_bad_values() -> None:

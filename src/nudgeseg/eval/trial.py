@@ -34,7 +34,7 @@ from nudgeseg.robot.sim_robot import SimOracle, SimRobot
 from nudgeseg.sim.scene import make_world
 from nudgeseg.sim.world import WorldConfig
 
-FLOW_CHOICES = ("dis", "oracle")
+FLOW_CHOICES = ("dis", "oracle", "pwc")
 
 
 class NoisyFlow:

@@ -319,14 +319,24 @@ def _make_oracle(*, lookup: FlowLookup | None = None, **kwargs: Any) -> OracleFl
     return OracleFlow(lookup, **kwargs)
 
 
+def _make_pwc(**kwargs: Any) -> FlowEstimator:
+    # Imported lazily: the learned backend needs torch, the classical ones do not.
+    from nudgeseg.perception.pwc import PWCFlow
+
+    return PWCFlow(**kwargs)
+
+
 FLOW_BACKENDS: dict[str, Callable[..., FlowEstimator]] = {
     "dis": _make_dis,
     "oracle": _make_oracle,
+    "pwc": _make_pwc,
 }
 """Flow backends by name; each factory takes keyword arguments only.
 
 ``"dis"`` accepts ``config=DISConfig(...)`` or the DISConfig fields; ``"oracle"`` requires
-``lookup=`` and raises ``ValueError`` without it.
+``lookup=`` and raises ``ValueError`` without it; ``"pwc"`` is the compact PWC-Net of
+:mod:`nudgeseg.perception.pwc` with the shipped weights (keyword arguments go to
+``PWCFlow``).
 """
 
 

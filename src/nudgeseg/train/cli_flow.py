@@ -1,0 +1,125 @@
+"""The ``train-flow`` and ``flow`` sub-commands of the ``nudgeseg`` command line.
+
+``nudgeseg train-flow --out weights.pt --minutes N`` trains the compact PWC-Net on
+simulator pairs (resumable: it continues from ``weights.pt.ckpt``). ``nudgeseg flow A.png
+B.png --method pwc|dis --out DIR`` estimates the flow between any two images and writes
+``flow.npy`` ((H, W, 2) float32, (dx, dy) pixels from A to B), ``uncertainty.npy``
+((H, W) float32) and their colour pictures ``flow.png`` and ``uncertainty.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from typing import Any
+
+import numpy as np
+
+__all__ = ["add_parsers", "cmd_train_flow", "cmd_flow", "FLOW_METHODS"]
+
+FLOW_METHODS = ("pwc", "dis")
+"""Methods of the ``flow`` sub-command."""
+
+
+def cmd_train_flow(args: argparse.Namespace) -> int:
+    """Train the PWC-Net (``nudgeseg train-flow``)."""
+    from nudgeseg.train.train_flow import FlowTrainConfig, checkpoint_path, train_flow
+
+    if not args.minutes > 0:
+        raise ValueError(f"--minutes must be > 0, got {args.minutes}")
+    kwargs: dict[str, Any] = {"threads": args.threads}
+    if args.cache is not None:
+        kwargs["cache_dir"] = args.cache
+    if args.pairs is not None:
+        kwargs["n_pairs"] = args.pairs
+    if args.batch_size is not None:
+        kwargs["batch_size"] = args.batch_size
+    config = FlowTrainConfig(**kwargs)
+    ckpt = checkpoint_path(args.out)
+    if not args.no_resume and ckpt.exists():
+        print(f"resuming from {ckpt}", flush=True)
+    t0 = time.perf_counter()
+    out = train_flow(
+        args.out, args.minutes, config=config, resume=not args.no_resume, seed=args.seed
+    )
+    print(f"weights written to {out} ({time.perf_counter() - t0:.0f} s); checkpoint {ckpt}")
+    return 0
+
+
+def cmd_flow(args: argparse.Namespace) -> int:
+    """Flow between two image files (``nudgeseg flow``)."""
+    from nudgeseg import io, viz
+
+    method = str(args.method)
+    if method not in FLOW_METHODS:
+        raise ValueError(f"unknown flow method {method!r}: choose one of {list(FLOW_METHODS)}")
+    if method != "pwc" and args.weights is not None:
+        raise ValueError(f"--weights applies to --method pwc only, not {method!r}")
+    if method != "dis" and args.preset is not None:
+        raise ValueError(f"--preset applies to --method dis only, not {method!r}")
+    a = io.read_image(args.image_a)
+    b = io.read_image(args.image_b)
+    if a.shape != b.shape:
+        raise ValueError(
+            f"images must have the same size: {args.image_a} is {a.shape[1]}x{a.shape[0]}, "
+            f"{args.image_b} is {b.shape[1]}x{b.shape[0]}"
+        )
+    estimator: Any
+    if method == "pwc":
+        from nudgeseg.perception.pwc import PWCFlow
+
+        estimator = PWCFlow(args.weights)
+    else:
+        from nudgeseg.perception.flow import DISConfig, DISFlow
+
+        estimator = DISFlow(DISConfig() if args.preset is None else DISConfig(preset=args.preset))
+    out = io.ensure_dir(args.out)
+    t0 = time.perf_counter()
+    result = estimator.estimate_images(a, b)
+    seconds = time.perf_counter() - t0
+    np.save(out / "flow.npy", result.flow.astype(np.float32))
+    np.save(out / "uncertainty.npy", result.uncertainty.astype(np.float32))
+    io.write_png(out / "flow.png", viz.flow_to_color(result.flow))
+    io.write_png(out / "uncertainty.png", viz.colormap(result.uncertainty))
+    mag = np.linalg.norm(result.flow, axis=-1)
+    print(
+        f"{method} flow {a.shape[1]}x{a.shape[0]} in {seconds:.2f} s: mean |flow| "
+        f"{float(mag.mean()):.2f} px, max {float(mag.max()):.1f} px; mean uncertainty "
+        f"{float(result.uncertainty.mean()):.3g}; written to {out}/flow.npy, "
+        "uncertainty.npy, flow.png, uncertainty.png"
+    )
+    return 0
+
+
+def add_parsers(subparsers: Any) -> None:
+    """Add the ``train-flow`` and ``flow`` sub-commands to an argparse ``subparsers``."""
+    p = subparsers.add_parser(
+        "train-flow", help="train the PWC-Net flow on simulator pairs (resumable)"
+    )
+    p.add_argument("--out", required=True, help="weights file to write, e.g. weights.pt")
+    p.add_argument(
+        "--minutes",
+        type=float,
+        required=True,
+        help="total training time, minutes (a resumed run continues up to this total)",
+    )
+    p.add_argument("--cache", default=None, help="folder of cached simulator pairs")
+    p.add_argument("--pairs", type=int, default=None, help="simulator pairs to cache and use")
+    p.add_argument("--batch-size", type=int, default=None, help="pairs per training step")
+    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    p.add_argument("--seed", type=int, default=0, help="seed of sampling and initial weights")
+    p.add_argument(
+        "--no-resume", action="store_true", help="start afresh even if <out>.ckpt exists"
+    )
+    p.set_defaults(func=cmd_train_flow)
+
+    p = subparsers.add_parser("flow", help="optical flow and its uncertainty between two images")
+    p.add_argument("image_a", help="reference image A (flow goes from A to B)")
+    p.add_argument("image_b", help="moving image B, same size as A")
+    p.add_argument("--method", default="pwc", help="flow method: pwc (default) or dis")
+    p.add_argument("--weights", default=None, help="PWC-Net weights (default: the shipped ones)")
+    p.add_argument(
+        "--preset", default=None, help="DIS preset: ultrafast, fast or medium (default ultrafast)"
+    )
+    p.add_argument("--out", required=True, help="output folder")
+    p.set_defaults(func=cmd_flow)

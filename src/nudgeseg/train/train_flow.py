@@ -1,0 +1,396 @@
+"""Training of the compact PWC-Net on simulator pairs, with resumable checkpoints (Sec. II-D).
+
+Recipe (see docs/flow.md for the run that made the shipped weights):
+
+1. Render ``n_pairs`` simulator pairs into a cache (:func:`~nudgeseg.train.flow_data.build_cache`,
+   training seeds only); this is not counted in the training time.
+2. Train for a wall-clock budget. Each batch mixes cached simulator pairs and
+   FlyingChairs-style pairs made on the fly from cached frames
+   (:func:`~nudgeseg.train.flow_data.flying_pair`), augmented by random scaling, crops,
+   flips, and photometric changes applied identically to both frames (gamma, gain,
+   offset, defocus blur), plus independent sensor noise per frame.
+3. The first ``l1_fraction`` of the budget minimises the multi-scale L1 loss of Eq. (6)
+   (flow only), the rest the heteroscedastic loss of Eq. (7) (flow and rho), as the paper
+   builds Eq. (7) on Eq. (6). Adam; the learning rate warms up linearly, then follows a
+   cosine over the *time* budget, so a resumed run keeps the same schedule.
+
+``--minutes`` is the total budget across resumptions: a run that finds the checkpoint
+``<out>.ckpt`` continues from its step and elapsed time until the budget is spent. The
+weights file ``out`` is rewritten at every checkpoint, so a stopped run leaves usable
+weights.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import platform
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from nudgeseg.perception.pwc import (
+    PWCConfig,
+    build_network,
+    downsample_flow,
+    multiscale_loss,
+    normalise_pair,
+    save_weights,
+)
+from nudgeseg.train.flow_data import (
+    TRAIN_SEED_BASE,
+    PairArrays,
+    SimPairConfig,
+    build_cache,
+    flying_pair,
+    load_cache,
+)
+
+__all__ = ["FlowTrainConfig", "Batch", "make_batch", "train_flow", "checkpoint_path"]
+
+
+def _default_cache() -> str:
+    return str(Path(tempfile.gettempdir()) / "nudgeseg-flow-cache")
+
+
+@dataclass(frozen=True)
+class FlowTrainConfig:
+    """Data, augmentation and optimiser settings of :func:`train_flow`."""
+
+    cache_dir: str = dataclasses.field(default_factory=_default_cache)  # pair cache folder
+    n_pairs: int = 2400  # simulator pairs in the cache (training seeds)
+    batch_size: int = 4  # pairs per step
+    crop: tuple[int, int] = (256, 192)  # (W, H) training crop, pixels; multiples of 32
+    learning_rate: float = 5e-4  # peak Adam learning rate
+    min_lr_fraction: float = 0.03  # the cosine ends at this fraction of the peak
+    warmup_steps: int = 200  # linear learning-rate warm-up, steps
+    weight_decay: float = 0.0  # Adam L2 weight decay
+    grad_clip: float = 100.0  # gradient norm clipping, catches spikes only (0 = off)
+    l1_fraction: float = 0.4  # share of the budget trained with Eq. (6) before Eq. (7)
+    flying_fraction: float = 0.3  # share of FlyingChairs-style pairs in a batch
+    scale_probability: float = 0.5  # chance of rescaling a simulator pair
+    scale_range: tuple[float, float] = (0.8, 1.5)  # its scale factor (flow scales with it)
+    gamma_range: tuple[float, float] = (0.6, 1.6)  # gamma of both frames
+    gain_range: tuple[float, float] = (0.6, 1.4)  # gain of both frames
+    offset_range: tuple[float, float] = (-30.0, 30.0)  # offset of both frames, grey levels
+    noise_std_max: float = 4.0  # per-frame Gaussian noise std drawn up to this, grey levels
+    blur_probability: float = 0.2  # chance of a Gaussian defocus blur of both frames
+    blur_sigma_max: float = 1.2  # its largest sigma, pixels
+    checkpoint_every_s: float = 120.0  # wall-clock seconds between checkpoints
+    threads: int = 1  # torch.set_num_threads for the run
+
+    def __post_init__(self) -> None:
+        if self.n_pairs < 1 or self.batch_size < 1:
+            raise ValueError(
+                f"n_pairs and batch_size must be >= 1, got {self.n_pairs}, {self.batch_size}"
+            )
+        if any(c % 32 or c < 32 for c in self.crop):
+            raise ValueError(f"crop must be multiples of 32 pixels, got {self.crop}")
+        if not 0.0 <= self.l1_fraction <= 1.0 or not 0.0 <= self.flying_fraction <= 1.0:
+            raise ValueError(
+                f"l1_fraction and flying_fraction must be in [0, 1], got {self.l1_fraction}, "
+                f"{self.flying_fraction}"
+            )
+        if self.learning_rate <= 0 or self.threads < 1:
+            raise ValueError(
+                f"learning_rate and threads must be positive, got {self.learning_rate}, "
+                f"{self.threads}"
+            )
+
+
+def checkpoint_path(out: str | Path) -> Path:
+    """The checkpoint file next to the weights file ``out``: ``<out>.ckpt``."""
+    p = Path(out)
+    return p.with_name(p.name + ".ckpt")
+
+
+# ----------------------------------------------------------------------------- batches
+
+
+@dataclass(frozen=True)
+class Batch:
+    """A training batch as numpy arrays."""
+
+    image0: NDArray[np.float32]  # (B, H, W) grey levels 0..255
+    image1: NDArray[np.float32]  # (B, H, W)
+    flow: NDArray[np.float32]  # (B, H, W, 2) (dx, dy) pixels
+    valid: NDArray[np.float32]  # (B, H, W) 0/1
+
+
+def _photometric(
+    a: NDArray[np.float32], b: NDArray[np.float32], rng: np.random.Generator, c: FlowTrainConfig
+) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+    """The same gamma, gain, offset and blur on both frames, then per-frame noise."""
+    gamma = rng.uniform(*c.gamma_range)
+    gain = rng.uniform(*c.gain_range)
+    offset = rng.uniform(*c.offset_range)
+    sigma = rng.uniform(0.3, c.blur_sigma_max) if rng.random() < c.blur_probability else 0.0
+    out = []
+    for img in (a, b):
+        x = 255.0 * (np.clip(img, 0, 255) / 255.0) ** gamma * gain + offset
+        if sigma > 0:
+            x = np.asarray(cv2.GaussianBlur(x, (0, 0), sigma), np.float32)
+        out.append(x)
+    std = rng.uniform(0.0, c.noise_std_max)
+    out = [np.clip(x + rng.normal(0.0, std, x.shape), 0, 255).astype(np.float32) for x in out]
+    return out[0], out[1]
+
+
+def _sim_sample(
+    data: PairArrays, rng: np.random.Generator, c: FlowTrainConfig
+) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.float32], NDArray[np.bool_]]:
+    i = int(rng.integers(len(data)))
+    a = data.image0[i].astype(np.float32)
+    b = data.image1[i].astype(np.float32)
+    f = data.flow[i].astype(np.float32)
+    v = data.valid[i]
+    cw, ch = c.crop
+    h, w = a.shape
+    s_min = max(ch / h, cw / w)
+    if rng.random() < c.scale_probability or s_min > 1.0:
+        s = rng.uniform(max(c.scale_range[0], s_min), max(c.scale_range[1], s_min))
+        size = (max(cw, int(round(w * s))), max(ch, int(round(h * s))))
+        sx, sy = size[0] / w, size[1] / h
+        a = cv2.resize(a, size, interpolation=cv2.INTER_LINEAR)
+        b = cv2.resize(b, size, interpolation=cv2.INTER_LINEAR)
+        f = cv2.resize(f, size, interpolation=cv2.INTER_NEAREST) * np.array([sx, sy], np.float32)
+        v = cv2.resize(v.view(np.uint8), size, interpolation=cv2.INTER_NEAREST) > 0
+        h, w = a.shape
+    y = int(rng.integers(0, h - ch + 1))
+    x = int(rng.integers(0, w - cw + 1))
+    win = (slice(y, y + ch), slice(x, x + cw))
+    return a[win], b[win], f[win], v[win]
+
+
+def make_batch(
+    data: PairArrays, rng: np.random.Generator, config: FlowTrainConfig = FlowTrainConfig()
+) -> Batch:
+    """Draw and augment one batch (see the module docstring for the augmentations)."""
+    c = config
+    cw, ch = c.crop
+    a_s, b_s, f_s, v_s = [], [], [], []
+    for _ in range(c.batch_size):
+        if rng.random() < c.flying_fraction:
+            idx = rng.integers(len(data), size=6)
+            textures = [data.image0[int(k)] for k in idx]
+            p = flying_pair(textures, size=(cw, ch), seed=rng)
+            a, b = p.image0.astype(np.float32), p.image1.astype(np.float32)
+            f, v = p.flow, p.valid
+        else:
+            a, b, f, v = _sim_sample(data, rng, c)
+        if rng.random() < 0.5:
+            a, b, f, v = (
+                a[:, ::-1],
+                b[:, ::-1],
+                f[:, ::-1] * np.array([-1, 1], np.float32),
+                v[:, ::-1],
+            )
+        if rng.random() < 0.5:
+            a, b, f, v = a[::-1], b[::-1], f[::-1] * np.array([1, -1], np.float32), v[::-1]
+        a, b = _photometric(np.ascontiguousarray(a), np.ascontiguousarray(b), rng, c)
+        a_s.append(a)
+        b_s.append(b)
+        f_s.append(np.where(v[..., None], f, 0.0))
+        v_s.append(v)
+    return Batch(
+        image0=np.stack(a_s).astype(np.float32),
+        image1=np.stack(b_s).astype(np.float32),
+        flow=np.stack(f_s).astype(np.float32),
+        valid=np.stack(v_s).astype(np.float32),
+    )
+
+
+# ----------------------------------------------------------------------------- training
+
+
+def _lr(step: int, progress: float, c: FlowTrainConfig) -> float:
+    warm = min(1.0, (step + 1) / max(1, c.warmup_steps))
+    cos = 0.5 * (1.0 + np.cos(np.pi * min(1.0, progress)))
+    return float(c.learning_rate * warm * (c.min_lr_fraction + (1 - c.min_lr_fraction) * cos))
+
+
+def _machine() -> str:
+    return f"{platform.machine()} CPU, {os.cpu_count()} cores"
+
+
+def train_flow(
+    out: str | Path,
+    minutes: float,
+    *,
+    config: FlowTrainConfig = FlowTrainConfig(),
+    network: PWCConfig | None = None,
+    resume: bool = True,
+    progress: bool = True,
+    seed: int | np.random.Generator | None = 0,
+    data: PairArrays | None = None,
+) -> Path:
+    """Train the PWC-Net for ``minutes`` of wall-clock time in total and write ``out``.
+
+    Parameters
+    ----------
+    out : the weights file to write (``.pt``); the checkpoint is ``<out>.ckpt``.
+    minutes : total training budget, minutes of wall-clock time, across resumptions.
+    config : data, augmentation and optimiser settings.
+    network : the architecture (must match a checkpoint that is resumed); None is
+        ``PWCConfig()``.
+    resume : continue from ``<out>.ckpt`` if it exists (else start afresh).
+    progress : show a tqdm bar (elapsed seconds of the budget, loss, end-point error).
+    seed : the batch sampler's and initial weights' randomness (a resumed run restores
+        the checkpoint's sampler state instead).
+    data : pairs to train on instead of the simulator cache (e.g. in tests).
+
+    Returns
+    -------
+    ``out``.
+    """
+    import torch
+    from tqdm import tqdm
+
+    if not minutes > 0:
+        raise ValueError(f"minutes must be > 0, got {minutes}")
+    network = PWCConfig() if network is None else network
+    out = Path(out)
+    if out.parent and not out.parent.exists():
+        raise ValueError(f"the folder of the weights file {out} does not exist")
+    torch.set_num_threads(config.threads)
+    budget_s = 60.0 * float(minutes)
+    if data is None:
+        cache = Path(config.cache_dir)
+        build_cache(
+            cache,
+            config.n_pairs,
+            seed_base=TRAIN_SEED_BASE,
+            config=SimPairConfig(),
+            progress=progress,
+        )
+        data = load_cache(cache, limit=config.n_pairs)
+    rng = np.random.default_rng(seed)
+    torch_seed = int(rng.integers(2**31))
+    net = build_network(network, seed=torch_seed)
+    opt = torch.optim.Adam(
+        net.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay
+    )
+    step, elapsed, samples = 0, 0.0, 0
+    history: list[dict[str, float]] = []
+    ckpt = checkpoint_path(out)
+    if resume and ckpt.exists():
+        state = torch.load(ckpt, map_location="cpu", weights_only=False)
+        if state["network"] != network.to_dict():
+            raise ValueError(
+                f"checkpoint {ckpt} was trained with PWCConfig {state['network']}, not "
+                f"{network.to_dict()}; delete it or pass the same network"
+            )
+        net.load_state_dict(state["model"])
+        opt.load_state_dict(state["optimizer"])
+        step, elapsed, samples = state["step"], state["elapsed_s"], state["samples"]
+        history = state["history"]
+        rng.bit_generator.state = state["rng"]
+        torch.set_rng_state(state["torch_rng"])
+
+    def meta() -> dict[str, Any]:
+        return {
+            "trained_by": "nudgeseg train-flow",
+            "steps": step,
+            "samples": samples,
+            "minutes": elapsed / 60.0,
+            "budget_minutes": float(minutes),
+            "batch_size": config.batch_size,
+            "crop": list(config.crop),
+            "pairs": len(data),
+            "train_seed_base": TRAIN_SEED_BASE,
+            "flying_fraction": config.flying_fraction,
+            "l1_fraction": config.l1_fraction,
+            "learning_rate": config.learning_rate,
+            "machine": _machine(),
+            "threads": config.threads,
+            "torch": str(torch.__version__),
+            "final_loss": history[-1]["loss"] if history else None,
+            "final_epe": history[-1]["epe"] if history else None,
+        }
+
+    def save() -> None:
+        tmp = ckpt.with_name(ckpt.name + ".tmp")
+        torch.save(
+            {
+                "model": net.state_dict(),
+                "optimizer": opt.state_dict(),
+                "step": step,
+                "elapsed_s": elapsed,
+                "samples": samples,
+                "history": history,
+                "rng": rng.bit_generator.state,
+                "torch_rng": torch.get_rng_state(),
+                "network": network.to_dict(),
+                "config": dataclasses.asdict(config),
+            },
+            tmp,
+        )
+        os.replace(tmp, ckpt)
+        save_weights(out, net, meta=meta())
+
+    net.train()
+    bar = tqdm(
+        total=int(budget_s),
+        initial=int(min(elapsed, budget_s)),
+        unit="s",
+        desc="train-flow",
+        disable=not progress,
+        mininterval=2.0,
+    )
+    last_save = time.perf_counter()
+    run_loss, run_epe = 0.0, 0.0
+    while elapsed < budget_s:
+        t0 = time.perf_counter()
+        batch = make_batch(data, rng, config)
+        a = torch.from_numpy(batch.image0)[:, None]
+        b = torch.from_numpy(batch.image1)[:, None]
+        flow = torch.from_numpy(batch.flow).permute(0, 3, 1, 2).contiguous()
+        valid = torch.from_numpy(batch.valid)[:, None]
+        frac = elapsed / budget_s
+        for g in opt.param_groups:
+            g["lr"] = _lr(step, frac, config)
+        im1, im2 = normalise_pair(a, b)
+        o = net(im1, im2)
+        if frac < config.l1_fraction:  # Eq. (6): multi-scale L1 of the flow alone
+            loss = flow.new_zeros(())
+            for f, s, al in zip(o.flows, network.strides, network.alpha, strict=True):
+                t, w = downsample_flow(flow, valid, s)
+                loss = loss + al * (
+                    (t - f).abs().sum(1, keepdim=True) * w
+                ).sum() / w.sum().clamp_min(1e-6)
+        else:  # Eq. (7)
+            loss = multiscale_loss(o, flow, valid, network)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        if config.grad_clip > 0:
+            torch.nn.utils.clip_grad_norm_(net.parameters(), config.grad_clip)
+        opt.step()
+        with torch.no_grad():
+            t4, w4 = downsample_flow(flow, valid, network.strides[0])
+            epe = float(
+                (((t4 - o.flows[0]) ** 2).sum(1, keepdim=True).sqrt() * w4).sum()
+                / w4.sum().clamp_min(1e-6)
+            )
+        step += 1
+        samples += config.batch_size
+        dt = time.perf_counter() - t0
+        elapsed += dt
+        lv = float(loss.detach())
+        run_loss = 0.98 * run_loss + 0.02 * lv if step > 1 else lv
+        run_epe = 0.98 * run_epe + 0.02 * epe if step > 1 else epe
+        if step % 25 == 0:
+            history.append({"step": step, "elapsed_s": elapsed, "loss": run_loss, "epe": run_epe})
+        bar.update(int(min(elapsed, budget_s)) - bar.n)
+        bar.set_postfix(step=step, loss=f"{run_loss:.3f}", epe=f"{run_epe:.2f}", refresh=False)
+        if time.perf_counter() - last_save > config.checkpoint_every_s:
+            save()
+            last_save = time.perf_counter()
+    bar.close()
+    save()
+    return out
