@@ -18,6 +18,8 @@ frame.
 - ``no-propagation``: the previous hypothesis is merged without warping it by the flow.
 - ``no-verification``: the run ends at convergence, without the verification nudges.
 - ``oracle-flow``: the simulator's ground-truth flow instead of DIS.
+- ``pwc-flow``: the learned PWC-Net flow and uncertainty (:mod:`nudgeseg.perception.pwc`)
+  instead of DIS.
 
 *Passive* methods (:mod:`.baselines`) see single frames of the default ``nudgeseg``
 interaction of the same trial (same seed and robot): the initial frame, before anything
@@ -228,6 +230,12 @@ METHODS: dict[str, Method] = {
         "active",
         "NudgeSeg with the simulator's ground-truth flow",
         lambda s: dataclasses.replace(s, flow="oracle"),
+    ),
+    "pwc-flow": Method(
+        "pwc-flow",
+        "active",
+        "NudgeSeg with the learned PWC-Net flow and its uncertainty (Sec. II-D)",
+        lambda s: dataclasses.replace(s, flow="pwc"),
     ),
     **{
         name: Method(
