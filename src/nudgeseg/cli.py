@@ -186,7 +186,11 @@ def build_parser() -> argparse.ArgumentParser:
     ):
         p = sub.add_parser(name, help=hlp)
         _add_scene_args(p)
-        p.add_argument("--flow", default="dis", help="flow backend: dis (default), pwc (learned), or oracle (ground truth)")
+        p.add_argument(
+            "--flow",
+            default="dis",
+            help="flow: dis (default), pwc (learned) or oracle (ground truth)",
+        )
         p.add_argument("--max-nudges", type=int, default=None, help="nudge budget")
         if name == "run":
             p.add_argument("--out", required=True, help="output folder")
