@@ -192,7 +192,11 @@ def test_halo_removal_puts_the_mask_on_the_object() -> None:
         a, b, truth = disc_pair(seed)
         flow = dis.estimate_images(a, b).flow
         on = segment_motion(a, b, flow)
-        off = segment_motion(a, b, flow, config=ClusterConfig(halo_removal=False))
+        # "Off" is the plain flow-magnitude mask, unrefined (refinement alone also pulls
+        # the segment back onto the disc).
+        off = segment_motion(
+            a, b, flow, config=ClusterConfig(halo_removal=False, refine_band_px=0)
+        )
         assert isinstance(on, MotionSegmentation)
         ious_on.append(iou(best_segment(on.labels, truth), truth))
         ious_off.append(iou(best_segment(off.labels, truth), truth))

@@ -160,7 +160,16 @@ def test_a_split_on_verification_sends_the_loop_back_to_nudging(
         return MotionSegmentation(labels, labels > 0, np.zeros_like(flow), np.eye(3))
 
     monkeypatch.setattr(loop_module, "segment_motion", scripted)
-    config = dataclasses.replace(FAKE_CONFIG, n_compare=1)
+    # The scripted clusters are whole frames, so the loop must not crop them; the script
+    # has no cluster for a nudge of the unexplained pile, so that is not verified; and
+    # the squares keep their corners (no smoothing opening).
+    config = dataclasses.replace(
+        FAKE_CONFIG,
+        n_compare=1,
+        roi_margin_px=None,
+        policy=dataclasses.replace(FAKE_CONFIG.policy, explore_unexplained=False),
+        masks=dataclasses.replace(FAKE_CONFIG.masks, smooth_radius_px=0),
+    )
     res = run_nudgeseg(FakeRobot(n_blobs=2, seed=0), _ZeroFlow(), config=config)
     kinds = [s.kind for s in res.steps]
     assert kinds == [

@@ -57,14 +57,18 @@ class ClusterConfig:
     min_samples: int = 8  # DBSCAN core-point neighbourhood size, the point itself included
     grid_step: int = 4  # subsampling stride of the clustered grid, pixels
     min_motion_px: float = 1.0  # residual flow magnitude below which a pixel is static, pixels
-    min_segment_area: int = 200  # smallest segment kept at full resolution, pixels
+    min_segment_area: int = 800  # smallest segment kept at full resolution (see MaskConfig), px
     compensate_camera: bool = True  # remove the table-plane homography before clustering
     homography_step: int = 12  # stride of the flow correspondences fed to RANSAC, pixels
     ransac_threshold_px: float = 1.0  # RANSAC reprojection threshold for the homography, pixels
     min_inlier_fraction: float = 0.3  # below this, the homography is rejected (identity used)
     identity_tol_px: float = 0.05  # a homography moving no image corner further is the identity
     halo_removal: bool = True  # photometric tests that keep masks on the objects' edges
-    patch_px: int = 7  # side of the box over which photometric errors are averaged, pixels
+    # Side of the box over which photometric errors are averaged, pixels. Evidence is
+    # spread over the box (see _window_evidence), so the box also sets how far masks
+    # overreach an object's edge; 5 px against 7 px: mean IoU 0.745 against 0.719 on
+    # the rocks (20 tuning scenes, DIS).
+    patch_px: int = 5
     photometric_ratio: float = 1.5  # evidence iff e_background > ratio * e_motion + margin
     photometric_margin: float = 3.0  # grey levels of slack for sensor and interpolation noise
     # A motion explains a pixel only if its error is also below inlier_factor times the
@@ -74,6 +78,11 @@ class ClusterConfig:
     fill_holes: bool = True  # fill holes of the motion masks (untextured object interiors)
     refine_band_px: int = 12  # how far refinement may move a segment's edge, pixels (0 = off)
     texture_floor: float = 4.0  # both errors below this = no photometric evidence, grey levels
+    # Splitting a cluster that holds several affine motions, see _split_by_affine.
+    max_motions: int = 3  # most affine motions one cluster is split into (1 = off)
+    affine_inlier_px: float = 1.0  # RANSAC inlier threshold of a cluster's affine motion, px
+    split_fraction: float = 0.2  # a cluster with more outliers than this is split further
+    split_gap_px: float = 2.0  # a further motion must differ from the others by this, px
 
     def __post_init__(self) -> None:
         if not self.grid_step >= 1:
@@ -635,6 +644,125 @@ def _compensate(
     return flow - homography_flow(homography, flow.shape[:2]), homography
 
 
+def _split_disconnected(labels: NDArray[np.uint16], min_area: int) -> NDArray[np.uint16]:
+    """One segment per connected piece of each label; pieces below ``min_area`` go.
+
+    DBSCAN links grid points through the flow smeared over the table between two
+    objects that moved alike; once the motion mask and the refinement have removed that
+    table, the cluster falls into pieces, one per object, which must not stay one
+    segment.
+    """
+    out = np.zeros_like(labels)
+    nxt = 1
+    boxes: list[tuple[slice, slice] | None] = ndi.find_objects(labels)  # type: ignore[assignment]
+    for k, box in enumerate(boxes, start=1):
+        if box is None:
+            continue
+        n, comp, stats, _ = cv2.connectedComponentsWithStats(
+            (labels[box] == k).view(np.uint8), connectivity=8
+        )
+        for i in range(1, n):
+            if stats[i, cv2.CC_STAT_AREA] >= min_area:
+                out[box][comp == i] = nxt
+                nxt += 1
+    return _relabel_by_area(out, min_area)
+
+
+# --------------------------------------------------------------------------- affine split
+
+
+def _ransac_affine(
+    src: NDArray[np.float32], dst: NDArray[np.float32], threshold: float
+) -> tuple[NDArray[np.float64] | None, NDArray[np.bool_]]:
+    """RANSAC affine ``(2, 3)`` mapping ``src`` to ``dst`` and its inlier mask."""
+    if len(src) < 6:
+        return None, np.zeros(len(src), bool)
+    model, inliers = cv2.estimateAffine2D(
+        src, dst, method=cv2.RANSAC, ransacReprojThreshold=threshold, maxIters=500, confidence=0.99
+    )
+    if model is None or inliers is None or not np.all(np.isfinite(model)):
+        return None, np.zeros(len(src), bool)
+    return np.asarray(model, np.float64), inliers.ravel().astype(bool)
+
+
+def _split_by_affine(
+    flow: NDArray[np.float32], labels: NDArray[np.uint16], config: ClusterConfig
+) -> NDArray[np.uint16]:
+    """Split clusters whose flow is several affine motions into one segment per motion.
+
+    DBSCAN links neighbours whose flows differ by less than τ_M and τ_A, so across the
+    edge between two objects that moved differently, where a dense flow blends the two
+    motions smoothly, it chains them into one cluster. Each cluster is therefore
+    tested for a single affine motion (RANSAC on the grid samples, inliers within
+    ``affine_inlier_px``); if more than ``split_fraction`` of the samples are outliers,
+    a second motion is fitted to them, and so on up to ``max_motions``. Every pixel of
+    the cluster then goes to the motion that explains its flow best (smoothed by a
+    median filter, so that the blended band splits at its middle), and each resulting
+    part of at least ``min_segment_area`` becomes a cluster of its own. A single body
+    whose flow is not affine (a rock rolling over) may be cut too; the loop merges such
+    parts again when their motions agree where they meet
+    (:func:`nudgeseg.perception.masks.merge_by_motion`).
+    """
+    h, w = labels.shape
+    s = config.grid_step
+    off = s // 2
+    out = np.zeros_like(labels)
+    nxt = 1
+    boxes: list[tuple[slice, slice] | None] = ndi.find_objects(labels)  # type: ignore[assignment]
+    for k, box in enumerate(boxes, start=1):
+        if box is None:
+            continue
+        seg = labels[box] == k
+        r0, c0 = box[0].start, box[1].start
+        # Grid samples of the cluster, on the same lattice as the clustering.
+        g0 = (off - r0) % s
+        g1 = (off - c0) % s
+        vs, us = np.nonzero(seg[g0::s, g1::s])
+        vs, us = vs * s + g0 + r0, us * s + g1 + c0
+        src = np.column_stack([us, vs]).astype(np.float32)
+        dst = src + flow[vs, us]
+        models: list[NDArray[np.float64]] = []
+        free = np.ones(len(src), bool)
+        while len(models) < config.max_motions:
+            model, inl = _ransac_affine(src[free], dst[free], config.affine_inlier_px)
+            if model is None:
+                break
+            if models:
+                # A further motion must be a solid part of the cluster (not a band of
+                # blended flow along an edge) and must differ from the motions found.
+                sel = src[free][inl]
+                ph = np.column_stack([sel, np.ones(len(sel))])
+                gap = min(
+                    float(np.median(np.linalg.norm(ph @ (model - m).T, axis=1))) for m in models
+                )
+                if inl.sum() * s * s < 2 * config.min_segment_area or gap < config.split_gap_px:
+                    break
+            models.append(model)
+            idx = np.flatnonzero(free)
+            free[idx[inl]] = False
+            if free.sum() * s * s < config.min_segment_area or free.mean() <= config.split_fraction:
+                break
+        if len(models) <= 1:
+            out[box][seg] = nxt
+            nxt += 1
+            continue
+        ys, xs = np.nonzero(seg)
+        pts = np.column_stack([xs + c0, ys + r0, np.ones(len(xs))])
+        f = flow[ys + r0, xs + c0].astype(np.float64)
+        res = np.stack([np.linalg.norm(pts @ m.T - pts[:, :2] - f, axis=1) for m in models])
+        choice = np.zeros(seg.shape, np.uint8)
+        choice[ys, xs] = np.argmin(res, axis=0).astype(np.uint8) + 1
+        choice = np.asarray(cv2.medianBlur(choice, 5), np.uint8) * seg
+        for m in range(1, len(models) + 1):
+            n, comp = cv2.connectedComponents((choice == m).view(np.uint8), connectivity=8)
+            for i in range(1, n):
+                part = comp == i
+                if np.count_nonzero(part) >= config.min_segment_area:
+                    out[box][part] = nxt
+                    nxt += 1
+    return _relabel_by_area(out, config.min_segment_area)
+
+
 # --------------------------------------------------------------------------- refinement
 
 
@@ -720,7 +848,8 @@ def _refine(
         touching = np.zeros(n, bool)
         touching[comp[seg & (cand > 0)]] = True
         touching[0] = False
-        better = touching[comp] & (e_k < best_err[roi])
+        region = touching[comp]
+        better = region & (e_k < best_err[roi])
         best_err[roi][better] = e_k[better]
         best_lab[roi][better] = k
     return _relabel_by_area(best_lab, config.min_segment_area)
@@ -781,14 +910,15 @@ def segment_motion(
     flow: NDArray[np.float32],
     *,
     valid: NDArray[np.bool_] | None = None,
+    homography: NDArray[np.float64] | None = None,
     config: ClusterConfig = ClusterConfig(),
 ) -> MotionSegmentation:
     """Camera compensation, motion mask, clustering and refinement (Sec. II-B).
 
-    With ``config.halo_removal`` off this is compensation, a plain flow-magnitude mask
-    and :func:`cluster_flow`; with it on, the mask is :func:`motion_mask`'s photometric
-    one and the clusters are refined by :func:`refine_segments` (unless
-    ``refine_band_px`` is 0).
+    The motion mask is :func:`motion_mask`'s photometric one with
+    ``config.halo_removal``, a plain flow-magnitude mask without. Clusters holding
+    several affine motions are split (``max_motions``, see :func:`_split_by_affine`),
+    and all are refined by :func:`refine_segments` unless ``refine_band_px`` is 0.
 
     Parameters
     ----------
@@ -796,6 +926,8 @@ def segment_motion(
     moving_image : (H, W) uint8, frame j (after the nudge).
     flow : (H, W, 2) float32 flow i -> j, pixels.
     valid : optional (H, W) bool of pixels that may be moving.
+    homography : optional (3, 3) table-plane homography reference -> moving, used instead
+        of fitting one (e.g. fitted on the whole frame when this is a crop of it).
     config : see :class:`ClusterConfig`.
 
     Returns
@@ -807,20 +939,32 @@ def segment_motion(
     flow = check_flow("flow", flow, ref.shape)
     if valid is not None:
         valid = check_mask("valid", valid, ref.shape)
-    if config.compensate_camera:
+    if homography is not None:
+        homography = np.asarray(homography, dtype=np.float64)
+        if homography.shape != (3, 3) or not np.all(np.isfinite(homography)):
+            raise ValueError(f"homography must be a finite (3, 3) array, got {homography!r}")
+        if _is_identity(homography, ref.shape, config.identity_tol_px):
+            residual, homography = flow, np.eye(3)
+        else:
+            residual = flow - homography_flow(homography, ref.shape)
+    elif config.compensate_camera:
         residual, homography = _compensate(flow, valid, config)
     else:
         residual, homography = flow, np.eye(3)
     background_flow = None if residual is flow else flow - residual
     background = (
         _background_error(ref, mov, background_flow, config.patch_px)
-        if config.halo_removal
+        if config.halo_removal or config.refine_band_px > 0
         else None
     )
     moving = _motion_mask(ref, mov, flow, residual, background, valid, config)
     labels = _cluster_moving(residual, moving, config)
+    if config.max_motions > 1 and labels.any():
+        labels = _split_by_affine(residual, labels, config)
     if background is not None and config.refine_band_px > 0 and labels.any():
         labels = _refine(ref, mov, flow, labels, background, config)
+    if labels.any():
+        labels = _split_disconnected(labels, config.min_segment_area)
     return MotionSegmentation(
         labels=labels, moving=moving, residual_flow=residual, homography=homography
     )

@@ -163,7 +163,7 @@ class DISConfig:
     # (zeros; for interactive steps, which use the flow but not rho).
     uncertainty: Literal["forward_backward", "photometric", "none"] = "forward_backward"
     rho_blur_sigma: float = 1.0  # Gaussian sigma smoothing rho against speckle, pixels (0 = off)
-    finest_scale: int | None = None  # finest pyramid level solved (0 = full res, None = preset's)
+    finest_scale: int | None = 1  # finest pyramid level solved (0 = full res, None = preset's)
     variational_iterations: int | None = None  # variational refinement iterations (None = preset's)
 
     def __post_init__(self) -> None:

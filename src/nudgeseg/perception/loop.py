@@ -40,22 +40,32 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from nudgeseg.perception.cluster import ClusterConfig, MotionSegmentation, segment_motion
+from nudgeseg.perception.cluster import (
+    ClusterConfig,
+    MotionSegmentation,
+    compensate_camera_motion,
+    segment_motion,
+)
 from nudgeseg.perception.flow import FlowEstimator, FlowResult
 from nudgeseg.perception.masks import (
     MaskConfig,
+    MotionEvidence,
     Refinement,
     SegmentHistory,
     mean_iou,
+    merge_by_motion,
     refine_hypothesis,
+    regularize,
     warp_flow,
     warp_labels,
+    warp_mask,
 )
 from nudgeseg.perception.pile import PileConfig, PileEstimate, PileNotFoundError, find_pile
 from nudgeseg.perception.policy import (
     NoSegmentError,
     PolicyConfig,
     choose_nudge,
+    unexplained_regions,
     verification_nudge,
 )
 from nudgeseg.robot.interface import Frame, Robot
@@ -83,10 +93,26 @@ class NudgeSegConfig:
     masks: MaskConfig = field(default_factory=MaskConfig)  # Algorithm 1
     # Active-step camera motion, camera frame (x right, y down, z forward), metres.
     camera_translation_m: tuple[float, float, float] = (0.03, 0.0, 0.0)
-    first_nudge_distance_m: float = 0.02  # push length of the first nudge at N_1, metres
+    # Push lengths count from first contact. 5 mm moves the pushed rock 5-7 mm
+    # (~10 px at 0.32 m), well inside what DIS tracks; longer pushes topple stacked
+    # objects, whose flow fails. The first push, into the whole pile, is a little longer
+    # so that it moves several objects at once.
+    first_nudge_distance_m: float = 0.012  # push length of the first nudge at N_1, metres
+    # Pixels whose flow uncertainty rho exceeds this are not clustered, in the flow
+    # backend's rho units (pixels of forward-backward error for DIS; the oracle's rho is
+    # 0 or its invalid value); None clusters every pixel. Where a nudge topples an object
+    # the flow fails and its round trip misses by many pixels: without this bound those
+    # pixels become ragged clusters that stay in the hypothesis as spurious segments.
+    max_flow_uncertainty: float | None = 2.0
+    # Motion is looked for within this margin of the pile and the segments, pixels (None:
+    # in the whole frame). Nothing else on the table can move; see _Run._segment.
+    roi_margin_px: int | None = 64
     n_compare: int = 2  # n of Sec. II-C: H_{i+n} is compared with H_i
-    # Convergence when 1 - meanIoU(H_i warped to i+n, H_{i+n}) <= tau_converge.
-    tau_converge: float = 0.15
+    # Convergence when 1 - meanIoU(H_i warped to i+n, H_{i+n}) <= tau_converge. Masks
+    # that follow rock rims pixel by pixel differ by ~0.2 between nudges even when no
+    # segment changed, so a tighter bound is rarely met and verification (which explores
+    # what no segment explains) would never run within the nudge budget.
+    tau_converge: float = 0.3
     max_nudges: int = 15  # hard bound on the nudges of a run, all kinds together
     verification: bool = True  # ablation: False stops at convergence without verifying
     propagation: bool = True  # ablation: False merges with the *unwarped* previous masks
@@ -107,6 +133,8 @@ class NudgeSegConfig:
         for name in ("first_nudge_distance_m", "large_nudge_distance_m"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        if self.roi_margin_px is not None and self.roi_margin_px < 0:
+            raise ValueError(f"roi_margin_px must be >= 0 or None, got {self.roi_margin_px}")
         if self.n_compare < 1:
             raise ValueError(f"n_compare must be >= 1, got {self.n_compare}")
         if not 0.0 <= self.tau_converge < 1.0:
@@ -218,6 +246,13 @@ class _Run:
         self.history = SegmentHistory()
         # Past hypotheses warped along to the latest frame, for the test of Sec. II-C.
         self.window: list[NDArray[np.uint16]] = []
+        # Which segments of the latest hypothesis were seen to move differently.
+        self.evidence = MotionEvidence()
+        # The active step's pile C({O}), carried along to the latest frame, plus what the
+        # segments have shown to be part of it.
+        self.pile: NDArray[np.bool_] | None = None
+        # Masks that verification has still to nudge, carried along to the latest frame.
+        self.regions: list[NDArray[np.bool_]] = []
 
     @property
     def budget_left(self) -> int:
@@ -238,7 +273,9 @@ class _Run:
         t1 = time.perf_counter()
         fr = self.flow.estimate(before, after)
         t2 = time.perf_counter()
-        motion = segment_motion(before.image, after.image, fr.flow, config=self.cfg.cluster)
+        bound = self.cfg.max_flow_uncertainty
+        valid = None if bound is None else fr.uncertainty <= bound
+        motion = self._segment(before, after, fr.flow, valid, labels)
         t3 = time.perf_counter()
         # The previous hypothesis and this nudge's clusters and object motion live on the
         # before grid; the hypothesis of this step lives on the after grid, so all three
@@ -248,7 +285,12 @@ class _Run:
         clusters = warp_labels(motion.labels, fr.flow, close_radius_px=close)
         # The object motion (table motion removed), moved onto the after grid; Algorithm 1
         # uses it to tell what moved with a cluster, the policy for Σ of Eq. (5).
-        motion_j, motion_valid = warp_flow(motion.residual_flow)
+        # Only vectors near the pile are read (by the segments), and flow that failed its
+        # round trip is no evidence of how anything moved.
+        sources = _near(self.pile, labels, motion.labels, margin_px=_ROI_MARGIN_PX)
+        if valid is not None:
+            sources &= valid
+        motion_j, motion_valid = warp_flow(motion.residual_flow, sources=sources)
         refinement = refine_hypothesis(
             propagated,
             clusters,
@@ -257,7 +299,19 @@ class _Run:
             flow_valid=motion_valid,
             step=len(self.steps),
         )
+        refinement = regularize(refinement, config=self.cfg.masks)
+        refinement, evidence = merge_by_motion(
+            refinement,
+            motion_j,
+            flow_valid=motion_valid,
+            evidence=self.evidence,
+            config=self.cfg.masks,
+        )
+        self.evidence = evidence
         self.window = [warp_labels(h, fr.flow) for h in self.window]
+        if self.pile is not None:
+            self.pile = warp_mask(self.pile, fr.flow) | (refinement.labels > 0)
+        self.regions = [warp_mask(m, fr.flow) for m in self.regions]
         t4 = time.perf_counter()
         timings = StepTimings(
             flow_s=t2 - t1, segmentation_s=t3 - t2, propagation_s=t4 - t3, robot_s=t1 - t0
@@ -265,6 +319,63 @@ class _Run:
         return _Perceived(
             after, fr, motion, refinement, motion_j, motion_valid, bool(report.contact), timings
         )
+
+    def _segment(
+        self,
+        before: Frame,
+        after: Frame,
+        flow: NDArray[np.float32],
+        valid: NDArray[np.bool_] | None,
+        labels: NDArray[np.uint16],
+    ) -> MotionSegmentation:
+        """:func:`segment_motion` on the part of the frame where things can have moved.
+
+        A nudge moves the objects of the pile and nothing else; clustering the rest of
+        the table only costs time (it is 3/4 of the frame). The crop is the bounding box
+        of the pile and the segments grown by ``roi_margin_px``, which leaves enough
+        table around them for the table-plane homography of a moving camera.
+        """
+        margin = self.cfg.roi_margin_px
+        box = None if margin is None else _bounding_box(self.pile, labels, margin_px=margin)
+        if box is None:
+            return segment_motion(
+                before.image, after.image, flow, valid=valid, config=self.cfg.cluster
+            )
+        # The table plane is fitted on the whole frame, where the table dominates; in the
+        # crop the objects could outvote it.
+        cc = self.cfg.cluster
+        shift = np.eye(3)
+        shift[:2, 2] = (box[1].start, box[0].start)
+        crop_homography = None
+        if cc.compensate_camera:
+            _, full = compensate_camera_motion(
+                flow,
+                valid=valid,
+                step=cc.homography_step,
+                ransac_threshold_px=cc.ransac_threshold_px,
+                min_inlier_fraction=cc.min_inlier_fraction,
+                identity_tol_px=cc.identity_tol_px,
+            )
+            crop_homography = np.linalg.inv(shift) @ full @ shift
+        crop = segment_motion(
+            before.image[box],
+            after.image[box],
+            flow[box],
+            valid=None if valid is None else valid[box],
+            homography=crop_homography,
+            config=cc,
+        )
+        h, w = before.image.shape
+        lab = np.zeros((h, w), np.uint16)
+        lab[box] = crop.labels
+        moving = np.zeros((h, w), bool)
+        moving[box] = crop.moving
+        # Outside the crop nothing moved relative to the table: the residual is zero.
+        residual = np.zeros((h, w, 2), np.float32)
+        residual[box] = crop.residual_flow
+        # The crop's homography in full-frame pixels: T H T^-1, T the crop's offset.
+        homography = shift @ crop.homography @ np.linalg.inv(shift)
+        return MotionSegmentation(lab, moving, residual, homography)
 
     def commit(
         self,
@@ -319,6 +430,40 @@ class _Run:
         if self.hooks.on_step is not None:
             self.hooks.on_step(record, before, p.after, p.flow, labels)
         return record
+
+
+#: Margin around the pile and the segments within which flow is carried to the next
+#: frame, pixels: more than any motion that DIS still tracks.
+_ROI_MARGIN_PX = 40
+
+
+def _bounding_box(
+    pile: NDArray[np.bool_] | None, *label_images: NDArray[np.uint16], margin_px: int
+) -> tuple[slice, slice] | None:
+    """The bounding box of the pile and all segments grown by ``margin_px``, or None."""
+    shape = label_images[0].shape
+    union = np.zeros(shape, bool) if pile is None else pile.copy()
+    for lab in label_images:
+        union |= lab > 0
+    rows = np.flatnonzero(union.any(axis=1))
+    if rows.size == 0:
+        return None
+    cols = np.flatnonzero(union.any(axis=0))
+    return (
+        slice(max(int(rows[0]) - margin_px, 0), int(rows[-1]) + margin_px + 1),
+        slice(max(int(cols[0]) - margin_px, 0), int(cols[-1]) + margin_px + 1),
+    )
+
+
+def _near(
+    pile: NDArray[np.bool_] | None, *label_images: NDArray[np.uint16], margin_px: int
+) -> NDArray[np.bool_]:
+    """:func:`_bounding_box` as a mask (all False if there is nothing)."""
+    out = np.zeros(label_images[0].shape, bool)
+    box = _bounding_box(pile, *label_images, margin_px=margin_px)
+    if box is not None:
+        out[box] = True
+    return out
 
 
 def _rho_in_view(result: FlowResult, *, margin_px: float = 16.0) -> NDArray[np.float32]:
@@ -421,6 +566,7 @@ def run_nudgeseg(
         hooks.on_active(frame0, frame1, active_flow, pile)
     active_extra = StepTimings(flow_s=t2 - t1, segmentation_s=t3 - t2, robot_s=t1 - t0)
 
+    run.pile = pile.hull.copy()
     distance = cfg.large_nudge_distance_m if cfg.single_large_nudge else cfg.first_nudge_distance_m
     before = frame1
     p = run.perceive(before, empty, pile.first_point, pile.first_direction, distance)
@@ -486,8 +632,56 @@ def run_nudgeseg(
             return result(labels, before, pile, "converged")
 
         # (c) Verification, Sec. II-C: each segment once, towards its geometric centre.
-        pending = [e.label for e in run.history.at(run.steps[-1].index)]
+        # The parts of the pile that no segment explains come first: they are where an
+        # object that never moved would be (see unexplained_regions).
+        run.regions = (
+            unexplained_regions(run.pile, labels, config=cfg.policy)
+            if cfg.policy.explore_unexplained and run.pile is not None
+            else []
+        )
         split_any = False
+        tried: list[NDArray[np.float64]] = []  # directions of the current region's pushes
+        while run.regions:
+            if run.budget_left <= 0:
+                return result(labels, before, pile, "budget")
+            region = run.regions[0]
+            if not region.any():
+                run.regions.pop(0)
+                tried = []
+                continue
+            t0 = time.perf_counter()
+            point, direction = verification_nudge(
+                region,
+                offset_px=cfg.policy.boundary_offset_px,
+                avoid=labels > 0,
+                not_from=np.array(tried) if tried else None,
+            )
+            policy_s = time.perf_counter() - t0
+            p = run.perceive(before, labels, point, direction, cfg.policy.distance_m)
+            revealed = any(e.action in ("created", "split") for e in p.refinement.events)
+            run.commit(
+                before,
+                p,
+                kind="verification",
+                point=point,
+                direction=direction,
+                distance_m=cfg.policy.distance_m,
+                label=0,
+                kappa=float("nan"),
+                reason="verification_unexplained",
+                split=revealed,
+                extra=StepTimings(policy_s=policy_s),
+            )
+            labels, before, last = p.refinement.labels, p.after, p
+            if revealed:
+                split_any = True
+                break
+            tried.append(direction)
+            if p.contact or len(tried) >= cfg.policy.unexplained_attempts:
+                # Touched something that did not split, or out of tries: verified.
+                run.regions.pop(0)
+                tried = []
+        pending = [] if split_any else [e.label for e in run.history.at(run.steps[-1].index)]
         while pending:
             if run.budget_left <= 0:
                 return result(labels, before, pile, "budget")
@@ -504,6 +698,11 @@ def run_nudgeseg(
             # descendant: two motion clusters in it, or a cluster plus a static remainder.
             children = [e for e in events if target in e.parents]
             split = len(children) > 1
+            # A verification nudge that reveals an object no segment held yet (a
+            # "created" segment: a neighbour pushed by the verified one) also shows
+            # that the hypothesis was not complete, so it counts like a split: the
+            # unexplained part of the pile split off a new segment.
+            revealed = any(e.action == "created" for e in events)
             run.commit(
                 before,
                 p,
@@ -518,7 +717,7 @@ def run_nudgeseg(
                 extra=StepTimings(policy_s=policy_s),
             )
             labels, before, last = p.refinement.labels, p.after, p
-            if split:
+            if split or revealed:
                 split_any = True
                 break
             # Labels are renumbered by every refinement: follow the pending segments.

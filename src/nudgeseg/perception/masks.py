@@ -59,6 +59,7 @@ Two cases the algorithm does not spell out:
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from typing import Literal
@@ -85,6 +86,9 @@ __all__ = [
     "iou_matrix",
     "mean_iou",
     "relabel_sequential",
+    "MotionEvidence",
+    "merge_by_motion",
+    "regularize",
 ]
 
 Action = Literal["created", "updated", "split", "kept"]
@@ -95,11 +99,29 @@ class MaskConfig:
     """Knobs of mask propagation and refinement (Sec. II-B-2, Algorithm 1)."""
 
     tau_h: float = 0.5  # τ_H, match threshold on |A ∩ B| / min(|A|, |B|), in (0, 1)
-    min_area_px: int = 150  # segments and split-off remainders smaller than this go, px
+    # Segments and split-off remainders smaller than this go, px. The rocks and grass
+    # objects show >= ~1100 px at 800 x 600 (10th percentile); fragments of flow noise
+    # are smaller, and each one kept costs a whole object's IoU when it holds its match.
+    min_area_px: int = 800
     open_radius_px: int = 3  # opening of remainders: slivers thinner than ~2r+1 px go
     close_radius_px: int = 1  # hole filling after forward splatting in warp_labels, px
     same_motion_px: float = 1.0  # a remainder moved with a cluster if their median flows
     same_motion_rel: float = 0.3  # differ by <= same_motion_px + same_motion_rel * |cluster's|
+    # Evidence-based merging of segments, :func:`merge_by_motion` (not in the paper).
+    merge: bool = True  # merge adjacent segments that moved together and never apart
+    # Only a pair with a segment whose boundary this nudge drew (created or split) may
+    # merge: two established segments pushed together are more often two objects.
+    merge_new_only: bool = True
+    motion_erode_px: int = 4  # segment interiors (eroded this much) carry the motion, px
+    min_motion_samples: int = 25  # interior flow samples (stride 2) for a reliable motion
+    moved_px: float = 1.0  # a segment moved in a nudge if its median motion is >= this, px
+    same_gap_px: float = 0.75  # motion gap across the shared edge at most this -> one body, px
+    distinct_gap_px: float = 1.5  # gap above distinct_gap_px + distinct_gap_rel * |motion|
+    distinct_gap_rel: float = 0.15  # -> the two moved apart (never merged again)
+    adjacency_px: int = 3  # segments closer than this are neighbours, px
+    # Shape regularisation of every refined segment, :func:`regularize` (not in the paper).
+    fill_holes: bool = True  # fill the holes of a segment that no other segment occupies
+    smooth_radius_px: int = 2  # opening that removes spurs and speckle from a segment, px
 
     def __post_init__(self) -> None:
         if not 0.0 < self.tau_h < 1.0:
@@ -172,32 +194,44 @@ class SegmentHistory:
 # --------------------------------------------------------------------------- warping
 
 
-def _splat_sources(flow: NDArray[np.float32], sources: NDArray[np.bool_]) -> NDArray[np.int64]:
+def _splat_sources(
+    flow: NDArray[np.float32], sources: NDArray[np.bool_]
+) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
     """Forward splatting ``p -> round(p + f(p))`` of the ``sources`` pixels.
 
-    Returns, for every target pixel of the ``(H, W)`` grid, the flat index of the source
-    pixel that landed there, or -1. Where several sources land on one pixel, the one
-    with the largest flow magnitude (to 1/64 px; ties to the later pixel in raster
-    order) wins: in a nudge it is the pushed object that moves most, and a pushed object
-    slides over, not under, what it pushes against.
+    Returns the flat indices ``(targets, winners)`` of every target pixel of the
+    ``(H, W)`` grid that some source landed on, and of the source pixel that won it.
+    Where several sources land on one pixel, the one with the largest flow magnitude
+    (to 1/64 px; ties to the later pixel in raster order) wins: in a nudge it is the
+    pushed object that moves most, and a pushed object slides over, not under, what it
+    pushes against. Only the bounding box of the targets is allocated, so the cost
+    follows the number of sources, not the image size.
     """
     h, w = sources.shape
-    n = h * w
     vs, us = np.nonzero(sources)
     f = flow[vs, us]
     tu = np.rint(us + f[:, 0]).astype(np.int64)
     tv = np.rint(vs + f[:, 1]).astype(np.int64)
     inside = (tu >= 0) & (tu < w) & (tv >= 0) & (tv < h)
+    if not inside.any():
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
     src = (vs * w + us)[inside].astype(np.int64)
-    tgt = (tv * w + tu)[inside]
+    tu, tv = tu[inside], tv[inside]
+    u0, v0 = int(tu.min()), int(tv.min())
+    bw = int(tu.max()) - u0 + 1
+    local = (tv - v0) * bw + (tu - u0)
+    m = (int(tv.max()) - v0 + 1) * bw
+    n = h * w
     mag = np.rint(64.0 * np.hypot(f[inside, 0], f[inside, 1])).astype(np.int64)
     # One integer key orders by magnitude, then source index; the unbuffered maximum
     # keeps the winner per target deterministically (plain fancy assignment with
     # repeated indices does not promise which write survives), and is ~30x faster than
     # sorting.
-    best = np.full(n, -1, dtype=np.int64)
-    np.maximum.at(best, tgt, mag * n + src)
-    return np.where(best >= 0, best % n, -1)
+    best = np.full(m, -1, dtype=np.int64)
+    np.maximum.at(best, local, mag * n + src)
+    hit = np.flatnonzero(best >= 0)
+    targets = (hit // bw + v0) * w + (hit % bw + u0)
+    return targets, best[hit] % n
 
 
 def _disk(radius: int) -> NDArray[np.uint8]:
@@ -232,11 +266,10 @@ def warp_labels(
     """
     labels = check_labels("labels", labels)
     flow = check_flow("flow", flow, shape=labels.shape)
-    src = _splat_sources(flow, labels > 0)
-    flat = labels.ravel()
-    out = np.where(src >= 0, flat[np.maximum(src, 0)], 0).astype(np.uint16)
+    tgt, src = _splat_sources(flow, labels > 0)
     h, w = labels.shape
-    out = out.reshape(h, w)
+    out = np.zeros((h, w), np.uint16)
+    out.ravel()[tgt] = labels.ravel()[src]
     if close_radius_px > 0:
         # A disk (a cross at radius 1) rather than a square: a square also fills the
         # concave corner between two touching objects, and on the fake pile of the tests
@@ -271,6 +304,8 @@ def warp_mask(
 
 def warp_flow(
     flow: NDArray[np.floating],
+    *,
+    sources: NDArray[np.bool_] | None = None,
 ) -> tuple[NDArray[np.float32], NDArray[np.bool_]]:
     """Move a flow field ``i -> j`` onto the pixel grid of frame ``j``.
 
@@ -280,6 +315,8 @@ def warp_flow(
     Parameters
     ----------
     flow : (H, W, 2) float, ``(dx, dy)`` pixels from frame ``i`` to frame ``j``.
+    sources : optional (H, W) bool, the vectors to move (e.g. those near the segments,
+        or those that passed a reliability test); all if omitted.
 
     Returns
     -------
@@ -289,10 +326,15 @@ def warp_flow(
     """
     flow = check_flow("flow", flow)
     h, w = flow.shape[:2]
-    src = _splat_sources(flow, np.ones((h, w), dtype=bool))
-    valid = src >= 0
+    if sources is None:
+        sources = np.ones((h, w), dtype=bool)
+    else:
+        sources = check_mask("sources", sources, shape=(h, w))
+    tgt, src = _splat_sources(flow, sources)
     out = np.zeros((h * w, 2), dtype=np.float32)
-    out[valid] = flow.reshape(-1, 2)[src[valid]]
+    out[tgt] = flow.reshape(-1, 2)[src]
+    valid = np.zeros(h * w, dtype=bool)
+    valid[tgt] = True
     return out.reshape(h, w, 2), valid.reshape(h, w)
 
 
@@ -417,6 +459,26 @@ def _median_flow(
     return np.median(flow[sel].astype(np.float64), axis=0)
 
 
+def _piece_motion(
+    mask: NDArray[np.bool_], flow: NDArray[np.floating], valid: NDArray[np.bool_] | None
+) -> _SegmentMotion | None:
+    """Affine motion of the valid flow in ``mask`` (every second pixel), or None."""
+    boxes = ndimage.find_objects(mask.astype(np.uint8))
+    if not boxes or boxes[0] is None:
+        return None
+    box = boxes[0]
+    sel = mask[box].copy() if valid is None else mask[box] & valid[box]
+    sel[1::2, :] = False
+    sel[:, 1::2] = False
+    vs, us = np.nonzero(sel)
+    if vs.size < 6:
+        return None
+    pts = np.column_stack([us + box[1].start, vs + box[0].start]).astype(np.float64)
+    f = np.asarray(flow[box][vs, us], dtype=np.float64)
+    model, origin = _fit_affine_flow(pts, f)
+    return _SegmentMotion(pts, f, model, origin, float(np.median(np.hypot(f[:, 0], f[:, 1]))))
+
+
 def refine_hypothesis(
     propagated: NDArray[np.integer],
     new_clusters: NDArray[np.integer],
@@ -453,8 +515,46 @@ def refine_hypothesis(
         flow = check_flow("flow", flow, shape=prop.shape)
     if flow_valid is not None:
         flow_valid = check_mask("flow_valid", flow_valid, shape=prop.shape)
-    cfg = config
+    # Everything happens where the segments and clusters are: work on their bounding
+    # box (all the mask operations below cost the area they run on).
+    out = np.zeros(prop.shape, dtype=np.uint16)
+    box = _bounding_box((prop > 0) | (clus > 0), margin=config.open_radius_px + 2)
+    if box is None:
+        return Refinement(labels=out, events=())
+    labels, events = _refine_in_box(
+        prop[box],
+        clus[box],
+        config,
+        None if flow is None else flow[box],
+        None if flow_valid is None else flow_valid[box],
+        step,
+    )
+    out[box] = labels
+    return Refinement(labels=out, events=events)
 
+
+def _bounding_box(mask: NDArray[np.bool_], *, margin: int) -> tuple[slice, slice] | None:
+    """Slices of the bounding box of ``mask`` grown by ``margin`` (clipped), or None."""
+    rows = np.flatnonzero(mask.any(axis=1))
+    if rows.size == 0:
+        return None
+    cols = np.flatnonzero(mask.any(axis=0))
+    h, w = mask.shape
+    return (
+        slice(max(int(rows[0]) - margin, 0), min(int(rows[-1]) + margin + 1, h)),
+        slice(max(int(cols[0]) - margin, 0), min(int(cols[-1]) + margin + 1, w)),
+    )
+
+
+def _refine_in_box(
+    prop: NDArray[np.uint16],
+    clus: NDArray[np.uint16],
+    cfg: MaskConfig,
+    flow: NDArray[np.floating] | None,
+    flow_valid: NDArray[np.bool_] | None,
+    step: int,
+) -> tuple[NDArray[np.uint16], tuple[SegmentEvent, ...]]:
+    """Algorithm 1 proper, on a crop that holds every segment and cluster."""
     clus_area = {k: a for k, a in _areas(clus).items() if a >= cfg.min_area_px}
     prop_area = _areas(prop)
     inter = _intersections(clus, prop)
@@ -500,15 +600,17 @@ def refine_hypothesis(
                 pieces.append((part, p, c))
 
     # Uncovered parts of matched segments, Ĥ \ H: those that moved with one of the
-    # segment's clusters join it (H ∪ Ĥ); the rest is the old-only part of the symmetric
-    # difference and is split off.
+    # segment's clusters join it (H ∪ Ĥ), and so do those whose flow is too unreliable
+    # to tell (no evidence against the segment's memory); the rest is the old-only
+    # part of the symmetric difference and is split off.
     matched_parents = {p for _, p, _ in pieces if p}
     extra: list[tuple[NDArray[np.bool_], int, Action]] = []
     for p in sorted(matched_parents):
         own = [q for q in pieces if q[1] == p]
         rest = (prop == p) & ~claimed
         if flow is not None:
-            motions = [_median_flow(flow, flow_valid, q[0]) for q in own]
+            models = [_piece_motion(q[0], flow, flow_valid) for q in own]
+            main = int(np.argmax([np.count_nonzero(q[0]) for q in own]))
             n, comp, stats, _ = cv2.connectedComponentsWithStats(
                 rest.astype(np.uint8), connectivity=8
             )
@@ -516,18 +618,25 @@ def refine_hypothesis(
                 x, y, bw, bh = (int(v) for v in stats[i, :4])
                 box = (slice(y, y + bh), slice(x, x + bw))
                 part_box = comp[box] == i
-                fv = None if flow_valid is None else flow_valid[box]
-                m = _median_flow(flow[box], fv, part_box)
-                if m is None:
-                    continue
+                sel = part_box if flow_valid is None else part_box & flow_valid[box]
+                vs, us = np.nonzero(sel)
                 part = np.zeros_like(rest)
                 part[box] = part_box
+                if vs.size < cfg.min_motion_samples:
+                    own[main][0][part] = True
+                    rest &= ~part
+                    continue
+                pts = np.column_stack([us + x, vs + y]).astype(np.float64)
+                f = flow[box][vs, us].astype(np.float64)
                 best, best_gap = -1, np.inf
-                for qi, mq in enumerate(motions):
+                for qi, mq in enumerate(models):
                     if mq is None:
                         continue
-                    gap = float(np.linalg.norm(m - mq))
-                    tol = cfg.same_motion_px + cfg.same_motion_rel * float(np.linalg.norm(mq))
+                    # The cluster's own (affine) motion, carried to the part: a part of
+                    # a rotating object moves differently from the cluster's median but
+                    # as its motion predicts.
+                    gap = float(np.median(np.linalg.norm(_predict(mq, pts) - f, axis=1)))
+                    tol = cfg.same_motion_px + cfg.same_motion_rel * mq.speed
                     if gap <= tol and gap < best_gap:
                         best, best_gap = qi, gap
                 if best >= 0:
@@ -578,7 +687,7 @@ def refine_hypothesis(
                 step=step,
             )
         )
-    return Refinement(labels=out, events=tuple(events))
+    return out, tuple(events)
 
 
 def refine(
@@ -596,3 +705,319 @@ def refine(
     return refine_hypothesis(
         propagated, new_clusters, config=config, flow=flow, flow_valid=flow_valid
     ).labels
+
+
+# ------------------------------------------------------- merging by motion evidence
+
+
+@dataclass
+class MotionEvidence:
+    """Pairs of segments of the current hypothesis that were seen to move differently.
+
+    Kept across nudges by the loop and carried from one hypothesis to the next through
+    the parents of each :class:`SegmentEvent`.
+    """
+
+    distinct: set[tuple[int, int]] = field(default_factory=set)  # (a, b) labels, a < b
+
+    def is_distinct(self, a: int, b: int) -> bool:
+        """Whether segments ``a`` and ``b`` were ever seen to move differently."""
+        return (min(a, b), max(a, b)) in self.distinct
+
+    def carried(self, events: Iterable[SegmentEvent]) -> MotionEvidence:
+        """The evidence for a new hypothesis whose segments descend from ours by ``events``.
+
+        Two new segments moved apart if any of their parents did; a segment with no
+        parent (a new one) brings no evidence.
+        """
+        evs = list(events)
+        out: set[tuple[int, int]] = set()
+        for i, ea in enumerate(evs):
+            for eb in evs[i + 1 :]:
+                if any(self.is_distinct(p, q) for p in ea.parents for q in eb.parents if p != q):
+                    out.add((min(ea.label, eb.label), max(ea.label, eb.label)))
+        return MotionEvidence(out)
+
+
+@dataclass(frozen=True)
+class _SegmentMotion:
+    """Flow samples of one segment's interior and the affine motion that fits them."""
+
+    points: NDArray[np.float64]  # (N, 2) (u, v) pixels
+    flow: NDArray[np.float64]  # (N, 2) (dx, dy) pixels
+    model: NDArray[np.float64]  # (3, 2) affine: flow = [u - u0, v - v0, 1] @ model
+    origin: NDArray[np.float64]  # (2,) (u0, v0) centring of the fit
+    speed: float  # median flow magnitude, pixels
+
+
+def _fit_affine_flow(
+    points: NDArray[np.float64], flow: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Least-squares affine flow model with one trimming pass; returns (model, origin)."""
+    origin = points.mean(axis=0)
+    x = np.column_stack([points - origin, np.ones(len(points))])
+    model = np.linalg.lstsq(x, flow, rcond=None)[0]
+    # One pass of trimming: the rims of a segment carry flow smeared from its
+    # neighbours, which a plain least-squares fit would follow.
+    r = np.linalg.norm(x @ model - flow, axis=1)
+    keep = r <= max(2.5 * float(np.median(r)), 0.5)
+    if np.count_nonzero(keep) >= 6:
+        model = np.linalg.lstsq(x[keep], flow[keep], rcond=None)[0]
+    return np.asarray(model, np.float64), origin
+
+
+def _segment_motions(
+    labels: NDArray[np.uint16],
+    flow: NDArray[np.float32],
+    valid: NDArray[np.bool_] | None,
+    cfg: MaskConfig,
+) -> dict[int, _SegmentMotion]:
+    """Interior flow samples and affine motion of every segment with enough of them."""
+    out: dict[int, _SegmentMotion] = {}
+    kernel = _disk(cfg.motion_erode_px) if cfg.motion_erode_px > 0 else None
+    boxes: list[tuple[slice, slice] | None] = ndimage.find_objects(labels)  # type: ignore[assignment]
+    for k, box in enumerate(boxes, start=1):
+        if box is None:
+            continue
+        seg = (labels[box] == k).astype(np.uint8)
+        if kernel is not None:
+            seg = np.asarray(cv2.erode(seg, kernel, borderType=cv2.BORDER_CONSTANT, borderValue=0))
+        inner = seg > 0
+        if valid is not None:
+            inner &= valid[box]
+        # Every second pixel: neighbouring flow vectors are nearly identical anyway.
+        inner[1::2, :] = False
+        inner[:, 1::2] = False
+        vs, us = np.nonzero(inner)
+        if vs.size < cfg.min_motion_samples:
+            continue
+        f = flow[box][vs, us].astype(np.float64)
+        pts = np.column_stack([us + box[1].start, vs + box[0].start]).astype(np.float64)
+        model, origin = _fit_affine_flow(pts, f)
+        out[k] = _SegmentMotion(pts, f, model, origin, float(np.median(np.hypot(f[:, 0], f[:, 1]))))
+    return out
+
+
+def _contacts(
+    labels: NDArray[np.uint16], reach_px: int
+) -> dict[tuple[int, int], NDArray[np.float64]]:
+    """Where neighbouring segments touch: for each pair (a < b), the (u, v) pixels of
+    either segment within ``reach_px`` of the other, (N, 2) float64."""
+    h, w = labels.shape
+    kernel = _disk(max(reach_px, 1))
+    found: dict[tuple[int, int], list[NDArray[np.float64]]] = {}
+    boxes: list[tuple[slice, slice] | None] = ndimage.find_objects(labels)  # type: ignore[assignment]
+    for k, box in enumerate(boxes, start=1):
+        if box is None:
+            continue
+        r0, r1 = max(box[0].start - reach_px, 0), min(box[0].stop + reach_px, h)
+        c0, c1 = max(box[1].start - reach_px, 0), min(box[1].stop + reach_px, w)
+        win = labels[r0:r1, c0:c1]
+        grown = cv2.dilate((win == k).astype(np.uint8), kernel) > 0
+        near = np.where(grown & (win != k), win, 0)
+        vs, us = np.nonzero(near)
+        if vs.size == 0:
+            continue
+        owners = near[vs, us]
+        for q in np.unique(owners):
+            sel = owners == q
+            pts = np.column_stack([us[sel] + c0, vs[sel] + r0]).astype(np.float64)
+            key = (min(k, int(q)), max(k, int(q)))
+            found.setdefault(key, []).append(pts)
+    return {key: np.concatenate(v) for key, v in found.items()}
+
+
+def _predict(m: _SegmentMotion, points: NDArray[np.float64]) -> NDArray[np.float64]:
+    x = np.column_stack([points - m.origin, np.ones(len(points))])
+    return np.asarray(x @ m.model, np.float64)
+
+
+def merge_by_motion(
+    refinement: Refinement,
+    flow: NDArray[np.floating],
+    *,
+    flow_valid: NDArray[np.bool_] | None = None,
+    evidence: MotionEvidence | None = None,
+    config: MaskConfig = MaskConfig(),
+) -> tuple[Refinement, MotionEvidence]:
+    """Merge neighbouring segments that moved as one body and were never seen apart.
+
+    Not in the paper, which never merges. DBSCAN cuts one object into several clusters
+    wherever its flow varies faster than τ_M, τ_A allow between neighbours (rotation,
+    flow noise), and Algorithm 1 turns every such cluster into a segment of its own; a
+    segment once cut stays cut. Accumulated motion evidence separates the two cases:
+
+    - every segment's motion in this nudge is an affine flow fitted to its interior
+      (eroded by ``motion_erode_px``, since dense flow is smeared across edges);
+    - for neighbouring segments ``a`` and ``b`` (closer than ``adjacency_px``), the
+      *gap* is the median difference of the two models' flows at the pixels where the
+      segments touch. A rigid body cut in two has no motion discontinuity at the cut
+      (gap ~ noise); two bodies that moved differently do. (A single affine model
+      fitted to both is no test: its linear part bridges two translations with a
+      gradient and fits both to about a pixel.) Each model is extrapolated only from
+      its interior to its own edge;
+    - a gap above ``distinct_gap_px + distinct_gap_rel * |motion|`` records the pair as
+      having moved apart (in ``evidence``, kept for good: a past difference in motion is
+      strong evidence of two objects);
+    - a gap of at most ``same_gap_px`` with both segments moving (``moved_px``) is
+      evidence of one body, and the pair is merged unless it was ever seen apart.
+
+    Two objects pushed exactly together merge; the next nudge that moves them apart
+    splits them again through Algorithm 1. Two segments that did not move give no
+    evidence either way and are left alone.
+
+    Parameters
+    ----------
+    refinement : the output of :func:`refine_hypothesis` for this nudge.
+    flow : (H, W, 2) motion of this nudge (table motion removed) on the hypothesis'
+        grid, pixels.
+    flow_valid : optional (H, W) bool, where ``flow`` is defined.
+    evidence : the evidence of the previous hypothesis (the parents of the events);
+        None for none.
+    config : the thresholds above.
+
+    Returns
+    -------
+    The merged :class:`Refinement` (labels renumbered 1..K in the order of the first
+    member of each group; a merged segment's event lists all its members' parents) and
+    the evidence for its labels.
+    """
+    labels = check_labels("refinement.labels", refinement.labels)
+    flow = check_flow("flow", flow, shape=labels.shape)
+    if flow_valid is not None:
+        flow_valid = check_mask("flow_valid", flow_valid, shape=labels.shape)
+    cfg = config
+    ev = (evidence or MotionEvidence()).carried(refinement.events)
+    if not cfg.merge or len(refinement.events) < 2:
+        return refinement, ev
+    motions = _segment_motions(labels, flow, flow_valid, cfg)
+    candidates: list[tuple[float, int, int]] = []
+    actions = {e.label: e.action for e in refinement.events}
+
+    def fresh(k: int) -> bool:
+        return actions.get(k) in ("created", "split")
+
+    for (a, b), touch in sorted(_contacts(labels, cfg.adjacency_px).items()):
+        ma, mb = motions.get(a), motions.get(b)
+        if ma is None or mb is None or max(ma.speed, mb.speed) < cfg.moved_px:
+            continue
+        # The motion discontinuity across the shared boundary: a rigid body cut in two
+        # has none (both models agree where the parts meet); two bodies that moved
+        # differently do. Each model is extrapolated only from its interior to its own
+        # edge, so this is robust to the smeared flow at the edge itself.
+        gap = float(np.median(np.linalg.norm(_predict(ma, touch) - _predict(mb, touch), axis=1)))
+        tol = cfg.distinct_gap_px + cfg.distinct_gap_rel * max(ma.speed, mb.speed)
+        if gap > tol:
+            ev.distinct.add((a, b))
+        elif (
+            gap <= cfg.same_gap_px
+            and min(ma.speed, mb.speed) >= cfg.moved_px
+            and (not cfg.merge_new_only or fresh(a) or fresh(b))
+        ):
+            candidates.append((gap, a, b))
+
+    # Union-find over the candidates, best first, never joining groups seen apart.
+    parent = {e.label: e.label for e in refinement.events}
+
+    def root(x: int) -> int:
+        while parent[x] != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        return x
+
+    members: dict[int, set[int]] = {k: {k} for k in parent}
+    for _, a, b in sorted(candidates):
+        ra, rb = root(a), root(b)
+        if ra == rb or ev.is_distinct(a, b):
+            continue
+        if any(ev.is_distinct(p, q) for p in members[ra] for q in members[rb]):
+            continue
+        keep, gone = min(ra, rb), max(ra, rb)
+        parent[gone] = keep
+        members[keep] |= members.pop(gone)
+    if len(members) == len(refinement.events):
+        return refinement, ev
+
+    by_label = {e.label: e for e in refinement.events}
+    lut = np.zeros(int(labels.max()) + 1, np.uint16)
+    events: list[SegmentEvent] = []
+    new_of: dict[int, int] = {}
+    for new, r in enumerate(sorted(members), start=1):
+        group = sorted(members[r])
+        for k in group:
+            lut[k] = new
+            new_of[k] = new
+        largest = max(group, key=lambda k: by_label[k].area)
+        e = by_label[largest]
+        parents = tuple(sorted({p for k in group for p in by_label[k].parents}))
+        events.append(
+            dataclasses.replace(
+                e,
+                label=new,
+                parents=parents,
+                area=sum(by_label[k].area for k in group),
+            )
+        )
+    merged = MotionEvidence(
+        {(min(new_of[a], new_of[b]), max(new_of[a], new_of[b])) for a, b in ev.distinct}
+    )
+    return Refinement(labels=lut[labels], events=tuple(events)), merged
+
+
+# --------------------------------------------------------------- shape regularisation
+
+
+def regularize(refinement: Refinement, *, config: MaskConfig = MaskConfig()) -> Refinement:
+    """Fill each segment's holes and open it, so that masks do not fray over nudges.
+
+    Motion clusters are decided pixel by pixel, by flow and by photometric tests that
+    texture defeats here and there, so their rims are ragged and their interiors
+    speckled with holes; forward splatting adds more holes each time a segment is
+    propagated. The objects are solid, so (not in the paper) every segment's holes are
+    filled where no other segment is (``fill_holes``) and the segment is opened with a
+    disk of ``smooth_radius_px``; pieces below ``min_area_px`` go, and so does a
+    segment left with less than that.
+
+    Parameters
+    ----------
+    refinement : a refined hypothesis and its events.
+    config : fill_holes, smooth_radius_px and min_area_px.
+
+    Returns
+    -------
+    The regularised :class:`Refinement`, labels renumbered 1..K in the same order.
+    """
+    labels = check_labels("refinement.labels", refinement.labels)
+    if not (config.fill_holes or config.smooth_radius_px > 0) or not labels.any():
+        return refinement
+    h, w = labels.shape
+    pad = max(config.smooth_radius_px, 1) + 1
+    kernel = _disk(config.smooth_radius_px) if config.smooth_radius_px > 0 else None
+    out = np.zeros_like(labels)
+    boxes: list[tuple[slice, slice] | None] = ndimage.find_objects(labels)  # type: ignore[assignment]
+    for k, box in enumerate(boxes, start=1):
+        if box is None:
+            continue
+        r0, r1 = max(box[0].start - pad, 0), min(box[0].stop + pad, h)
+        c0, c1 = max(box[1].start - pad, 0), min(box[1].stop + pad, w)
+        win = labels[r0:r1, c0:c1]
+        seg = win == k
+        if config.fill_holes:
+            filled = ndimage.binary_fill_holes(seg)
+            seg = seg | (filled & (win == 0))
+        if kernel is not None:
+            seg = cv2.morphologyEx(seg.view(np.uint8), cv2.MORPH_OPEN, kernel) > 0
+        n, comp, stats, _ = cv2.connectedComponentsWithStats(seg.view(np.uint8), connectivity=8)
+        big = np.flatnonzero(stats[:, cv2.CC_STAT_AREA] >= config.min_area_px)
+        seg = np.isin(comp, big[big > 0])
+        target = out[r0:r1, c0:c1]
+        target[seg & (target == 0)] = k
+    areas = np.bincount(out.ravel(), minlength=int(labels.max()) + 1)
+    lut = np.zeros(areas.size, np.uint16)
+    events: list[SegmentEvent] = []
+    for e in refinement.events:
+        if areas[e.label] < config.min_area_px:
+            continue
+        lut[e.label] = len(events) + 1
+        events.append(dataclasses.replace(e, label=len(events) + 1, area=int(areas[e.label])))
+    return Refinement(labels=lut[out], events=tuple(events))

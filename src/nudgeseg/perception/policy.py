@@ -29,6 +29,7 @@ from typing import Literal
 import cv2
 import numpy as np
 from numpy.typing import NDArray
+from scipy import ndimage
 
 from nudgeseg.perception.checks import check_flow, check_labels, check_mask
 
@@ -41,6 +42,7 @@ __all__ = [
     "choose_nudge",
     "verification_nudge",
     "boundary_point",
+    "unexplained_regions",
 ]
 
 #: Floor added to both eigenvalues of Σ before taking their ratio, px^2. A segment whose
@@ -61,10 +63,19 @@ class PolicyConfig:
 
     kind: Literal["eigen", "random"] = "eigen"  # "eigen": the paper; "random": ablation
     tau_kappa: float = 1.5  # τ, condition-number threshold below which κ_* is noise
-    distance_m: float = 0.015  # push length of an interactive nudge on the table, metres
+    distance_m: float = 0.005  # push length of a nudge after first contact, metres
     boundary_offset_px: float = 6.0  # how far outside the segment the tool starts, pixels
     min_area_px: int = 50  # segments smaller than this are not nudged, pixels
     min_flow_px: int = 20  # segments with fewer valid flow vectors get no statistics
+    # Verification of the unexplained pile (see unexplained_regions): parts of the pile
+    # that no segment covers are nudged like segments; False verifies segments only.
+    explore_unexplained: bool = True
+    unexplained_gap_px: int = 6  # segments are grown this much before they are removed, px
+    unexplained_open_px: int = 15  # opening diameter that removes slivers between them, px
+    unexplained_min_area_px: int = 1500  # smallest unexplained region worth a nudge, px
+    # A verification push that touched nothing tested nothing: it is tried again from
+    # another side, up to this many pushes per region (1 = no retry).
+    unexplained_attempts: int = 2
 
     def __post_init__(self) -> None:
         if self.kind not in ("eigen", "random"):
@@ -75,6 +86,11 @@ class PolicyConfig:
             raise ValueError(f"distance_m must be positive, got {self.distance_m}")
         if self.boundary_offset_px < 0:
             raise ValueError(f"boundary_offset_px must be >= 0, got {self.boundary_offset_px}")
+        if self.unexplained_attempts < 1:
+            raise ValueError(f"unexplained_attempts must be >= 1, got {self.unexplained_attempts}")
+        for name in ("unexplained_gap_px", "unexplained_open_px", "unexplained_min_area_px"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.min_flow_px < 3:
             raise ValueError(
                 f"min_flow_px must be >= 3 for a 2x2 covariance, got {self.min_flow_px}"
@@ -135,14 +151,16 @@ def cluster_statistics(
     if valid is not None:
         valid = check_mask("valid", valid, shape=labels.shape)
     out: list[ClusterStats] = []
-    for k in np.unique(labels):
-        if k == 0:
+    boxes: list[tuple[slice, slice] | None] = ndimage.find_objects(labels)  # type: ignore[assignment]
+    for k, box in enumerate(boxes, start=1):
+        if box is None:
             continue
-        mask = labels == k
+        mask = labels[box] == k
         rows, cols = np.nonzero(mask)
         area = int(rows.size)
-        fmask = mask if valid is None else mask & valid
-        f = flow[fmask].astype(np.float64)
+        rows, cols = rows + box[0].start, cols + box[1].start
+        fmask = mask if valid is None else mask & valid[box]
+        f = flow[box][fmask].astype(np.float64)
         if len(f) < max(min_flow_px, 3):
             continue
         mean = f.mean(axis=0)
@@ -309,6 +327,7 @@ def verification_nudge(
     *,
     offset_px: float = PolicyConfig.boundary_offset_px,
     avoid: NDArray[np.bool_] | None = None,
+    not_from: NDArray[np.float64] | None = None,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """A push of one segment towards its geometric centre (Sec. II-C).
 
@@ -324,6 +343,9 @@ def verification_nudge(
     mask : (H, W) bool segment.
     offset_px : distance outside the hull vertex where the tool starts, pixels.
     avoid : optional (H, W) bool pixels the start point should not lie on.
+    not_from : optional (M, 2) unit push directions already tried (that touched
+        nothing); when any vertex allows it, the push comes from another side, more
+        than 90 degrees away from each.
 
     Returns
     -------
@@ -352,13 +374,65 @@ def verification_nudge(
         return np.clip(centre - [offset_px, 0.0], 0, [w - 1, h - 1]), np.array([1.0, 0.0])
     unit = radial / np.maximum(dist, 1e-9)[:, None]
     starts = np.clip(hull + offset_px * unit, [0.0, 0.0], [w - 1.0, h - 1.0])
-    order = np.argsort(-dist, kind="stable")
-    pick = int(order[0])
+    order = [int(i) for i in np.argsort(-dist, kind="stable")]
     if avoid is not None:
         free = ~avoid[np.rint(starts[:, 1]).astype(int), np.rint(starts[:, 0]).astype(int)]
-        free_order = [i for i in order if free[i]]
-        if free_order:
-            pick = int(free_order[0])
-    point = starts[pick]
+        order = [i for i in order if free[i]] or order
+    if not_from is not None:
+        # Another side than the pushes tried already: directions more than 90 degrees
+        # away from each of them.
+        away = np.asarray(not_from, dtype=np.float64).reshape(-1, 2)
+        order = [i for i in order if np.all(away @ -unit[i] < 0.0)] or order
+    point = starts[order[0]]
     direction = centre - point
     return point, direction / np.linalg.norm(direction)
+
+
+def unexplained_regions(
+    pile: NDArray[np.bool_],
+    labels: NDArray[np.integer],
+    *,
+    config: PolicyConfig = PolicyConfig(),
+) -> list[NDArray[np.bool_]]:
+    """Parts of the pile that no segment explains, largest first.
+
+    The active step's pile ``C({O})`` (Sec. II-A) is the first hypothesis of where the
+    objects are; every segment explains a part of it. An object that no nudge has moved
+    yet lies in the rest, which verification (Sec. II-C) treats like one more segment:
+    if nudging it reveals a new motion, the hypothesis was incomplete. The rest is the
+    pile minus the segments grown by ``unexplained_gap_px`` (their rims and the seams
+    between them are not unexplained objects), opened with a disk of
+    ``unexplained_open_px`` so that slivers between segments go, and cut into connected
+    regions of at least ``unexplained_min_area_px``.
+
+    Parameters
+    ----------
+    pile : (H, W) bool pile hypothesis in the frame of ``labels``.
+    labels : (H, W) uint16 hypothesis, 0 = background.
+    config : the unexplained_* fields.
+
+    Returns
+    -------
+    List of (H, W) bool masks, by decreasing area.
+    """
+    pile = check_mask("pile", pile)
+    labels = check_labels("labels", labels, shape=pile.shape)
+    seg = np.asarray((labels > 0).view(np.uint8))
+    if config.unexplained_gap_px > 0:
+        d = 2 * config.unexplained_gap_px + 1
+        seg = np.asarray(cv2.dilate(seg, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (d, d))))
+    rest = np.asarray((pile & (seg == 0)).view(np.uint8))
+    if config.unexplained_open_px > 1:
+        d = config.unexplained_open_px
+        rest = np.asarray(
+            cv2.morphologyEx(
+                rest, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (d, d))
+            )
+        )
+    n, comp, stats, _ = cv2.connectedComponentsWithStats(np.ascontiguousarray(rest), connectivity=8)
+    order = np.argsort(-stats[1:, cv2.CC_STAT_AREA], kind="stable") + 1
+    return [
+        comp == i
+        for i in order
+        if stats[i, cv2.CC_STAT_AREA] >= max(config.unexplained_min_area_px, 1)
+    ]
