@@ -1,0 +1,30 @@
+"""End to end in the simulator: NudgeSeg segments a rocks pile (issue 3's criterion on
+one tuning seed; the five-seed figure is in the README)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from nudgeseg.cli import main
+from nudgeseg.io import read_labels
+
+
+def test_nudgeseg_run_segments_a_rocks_pile(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    assert main(["run", "--objects", "rocks", "--seed", "2", "--out", str(out)]) == 0
+    result = json.loads((out / "result.json").read_text())
+    for key in ("iou", "dr50", "dr75", "iou_s", "nudges", "objects", "segments", "seconds"):
+        assert key in result
+    # Seed 2 is a tuning seed; with the defaults every object is found.
+    assert result["dr50"] >= 0.8, result
+    assert result["iou"] >= 0.7, result
+    labels, gt = read_labels(out / "labels.png"), read_labels(out / "gt_labels.png")
+    assert labels.shape == gt.shape == (600, 800)
+    assert 0 < len(np.unique(labels[labels > 0])) <= 2 * result["objects"]
+    steps = json.loads((out / "steps.json").read_text())
+    assert len(steps) == result["nudges"] and steps[0]["kind"] == "active"
+    for name in ("final.png", "run.gif", "active_step.png", "step_00.png"):
+        assert (out / name).stat().st_size > 0
