@@ -194,9 +194,7 @@ def test_halo_removal_puts_the_mask_on_the_object() -> None:
         on = segment_motion(a, b, flow)
         # "Off" is the plain flow-magnitude mask, unrefined (refinement alone also pulls
         # the segment back onto the disc).
-        off = segment_motion(
-            a, b, flow, config=ClusterConfig(halo_removal=False, refine_band_px=0)
-        )
+        off = segment_motion(a, b, flow, config=ClusterConfig(halo_removal=False, refine_band_px=0))
         assert isinstance(on, MotionSegmentation)
         ious_on.append(iou(best_segment(on.labels, truth), truth))
         ious_off.append(iou(best_segment(off.labels, truth), truth))
@@ -258,3 +256,79 @@ def test_no_motion_gives_empty_labels() -> None:
     img = texture(np.random.default_rng(5), (H, W), 2.0)
     seg = segment_motion(img, img.copy(), np.zeros((H, W, 2), np.float32))
     assert seg.labels.dtype == np.uint16 and not seg.labels.any() and not seg.moving.any()
+
+
+def _plain(**kwargs: object) -> ClusterConfig:
+    """Flow-magnitude mask, no photometric tests: the images do not matter."""
+    return ClusterConfig(halo_removal=False, refine_band_px=0, **kwargs)  # type: ignore[arg-type]
+
+
+def test_a_cluster_of_two_blended_motions_is_split_at_the_blend() -> None:
+    # Two touching boxes, one moving right, one moving down, with the flow blended
+    # linearly across a 32 px band between them, as a dense flow smears a motion edge:
+    # DBSCAN chains through the band, the affine test cuts the cluster in two.
+    flow = np.zeros((H, W, 2), np.float32)
+    left, right = np.zeros((H, W), bool), np.zeros((H, W), bool)
+    left[70:170, 60:160] = True
+    right[70:170, 160:260] = True
+    xs = np.arange(W, dtype=np.float32)
+    t = np.clip((xs - 144.0) / 32.0, 0.0, 1.0)[None, :].repeat(H, 0)
+    both = left | right
+    flow[..., 0][both] = (8.0 * (1 - t))[both]
+    flow[..., 1][both] = (8.0 * t)[both]
+    img = np.zeros((H, W), np.uint8)
+    unsplit = segment_motion(img, img, flow, config=_plain(max_motions=1)).labels
+    assert unsplit.max() == 1
+    labels = segment_motion(img, img, flow, config=_plain()).labels
+    assert labels.max() == 2
+    for truth in (left, right):
+        assert iou(best_segment(labels, truth), truth) > 0.85
+
+
+def test_one_rotating_body_is_not_split() -> None:
+    # A rigid rotation by 4 degrees about the box centre is one affine motion, although
+    # its flow direction varies across the box by far more than tau_a.
+    flow = np.zeros((H, W, 2), np.float32)
+    box = np.zeros((H, W), bool)
+    box[60:180, 80:240] = True
+    yy, xx = np.mgrid[0:H, 0:W].astype(np.float32)
+    a = np.deg2rad(4.0)
+    cx, cy = 160.0, 120.0
+    dx = (np.cos(a) - 1) * (xx - cx) - np.sin(a) * (yy - cy) + 3.0
+    dy = np.sin(a) * (xx - cx) + (np.cos(a) - 1) * (yy - cy)
+    flow[box] = np.stack([dx, dy], -1)[box]
+    img = np.zeros((H, W), np.uint8)
+    labels = segment_motion(img, img, flow, config=_plain(tau_a=np.pi)).labels
+    assert labels.max() == 1
+    assert iou(labels == 1, box) > 0.95
+
+
+def test_parts_of_a_cluster_that_do_not_touch_become_separate_segments() -> None:
+    # Two boxes moving alike, 6 px apart: closer than tau_d, so DBSCAN joins their grid
+    # points into one cluster, but no moving pixel connects them.
+    a, b = np.zeros((H, W), bool), np.zeros((H, W), bool)
+    a[80:160, 60:150] = True
+    b[80:160, 156:246] = True
+    flow = polar_flow(a | b, 6.0, 20.0)
+    img = np.zeros((H, W), np.uint8)
+    labels = segment_motion(img, img, flow, config=_plain()).labels
+    assert labels.max() == 2
+    assert iou(best_segment(labels, a), a) > 0.9 and iou(best_segment(labels, b), b) > 0.9
+
+
+def test_a_given_homography_replaces_the_fit() -> None:
+    # Camera drift as a pure translation of 2 px; the object moves 8 px more.
+    obj = disc((160, 120), 40)
+    flow = np.full((H, W, 2), 2.0, np.float32)
+    flow[obj] += (8.0, 0.0)
+    img = np.zeros((H, W), np.uint8)
+    shift = np.array([[1.0, 0.0, 2.0], [0.0, 1.0, 2.0], [0.0, 0.0, 1.0]])
+    seg = segment_motion(img, img, flow, homography=shift, config=_plain())
+    np.testing.assert_allclose(seg.homography, shift)
+    assert iou(seg.labels > 0, obj) > 0.9
+    np.testing.assert_allclose(seg.residual_flow[obj].mean(axis=0), (8.0, 0.0), atol=1e-4)
+    # Without compensation the whole table would move and be one segment.
+    none = segment_motion(img, img, flow, homography=np.eye(3), config=_plain())
+    assert (none.labels > 0).mean() > 0.9
+    with pytest.raises(ValueError, match="homography"):
+        segment_motion(img, img, flow, homography=np.eye(2))

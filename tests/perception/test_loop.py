@@ -240,3 +240,50 @@ def test_perception_imports_no_simulator_files_or_argparse() -> None:
                 assert not any(name == b or name.startswith(b + ".") for b in banned), (
                     f"{path.name} imports {name}"
                 )
+
+
+def test_verification_nudges_the_unexplained_pile_and_resumes_on_a_new_object(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Scripted clusters: the pile holds an object no segment explains; verifying the
+    unexplained part of the pile moves it, which sends the loop back to nudging."""
+    a = np.zeros((240, 320), bool)
+    c = np.zeros((240, 320), bool)
+    a[80:120, 120:160] = True
+    c[130:170, 170:210] = True
+
+    def lab(*masks: np.ndarray) -> np.ndarray:
+        out = np.zeros((240, 320), np.uint16)
+        for k, m in enumerate(masks, start=1):
+            out[m] = k
+        return out
+
+    calls = {"n": 0}
+
+    def scripted(reference_image, moving_image, flow, **kwargs) -> MotionSegmentation:  # type: ignore[no-untyped-def]
+        calls["n"] += 1
+        labels = lab(a) if calls["n"] <= 2 else lab(a, c)
+        return MotionSegmentation(labels, labels > 0, np.zeros_like(flow), np.eye(3))
+
+    monkeypatch.setattr(loop_module, "segment_motion", scripted)
+    config = dataclasses.replace(
+        FAKE_CONFIG,
+        n_compare=1,
+        roi_margin_px=None,
+        policy=dataclasses.replace(FAKE_CONFIG.policy, unexplained_attempts=1),
+        masks=dataclasses.replace(FAKE_CONFIG.masks, smooth_radius_px=0),
+    )
+    res = run_nudgeseg(FakeRobot(n_blobs=2, seed=0), _ZeroFlow(), config=config)
+    reasons = [s.reason for s in res.steps]
+    # Active step, one interactive nudge (converged), then the unexplained pile first.
+    assert reasons[:3] == ["first_nudge", res.steps[1].reason, "verification_unexplained"]
+    assert res.steps[2].kind == "verification" and res.steps[2].split
+    assert [e.action for e in res.history.at(2)] == ["updated", "created"]
+    # Back to the interactive steps, then verified with both objects.
+    assert res.steps[3].kind == "interactive"
+    assert res.termination == "verified"
+    assert mean_iou(res.labels, lab(a, c)) == 1.0
+    # The first verification of the unexplained pile pushed into the square pile from
+    # outside segment a.
+    p, d = res.steps[2].point_px, res.steps[2].direction_px
+    assert not a[int(round(p[1])), int(round(p[0]))] and abs(np.linalg.norm(d) - 1) < 1e-9

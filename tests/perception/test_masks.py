@@ -2,17 +2,24 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
 from nudgeseg.perception.masks import (
     MaskConfig,
+    MotionEvidence,
+    Refinement,
+    SegmentEvent,
     SegmentHistory,
     iou_matrix,
     mean_iou,
+    merge_by_motion,
     overlap_matrix,
     refine,
     refine_hypothesis,
+    regularize,
     relabel_sequential,
     warp_flow,
     warp_labels,
@@ -265,3 +272,154 @@ def test_other_bad_inputs_name_the_argument() -> None:
         mean_iou(labels, labels[:-1])
     with pytest.raises(ValueError, match="tau_h"):
         MaskConfig(tau_h=1.5)
+
+
+# ------------------------------------------- remainders, merging, regularisation
+
+
+def test_uncovered_part_with_unreliable_flow_stays_with_its_segment() -> None:
+    left, right = _box(20, 50, 20, 50), _box(20, 50, 50, 80)
+    flow = np.zeros((H, W, 2), np.float32)
+    flow[left] = (6.0, 0.0)
+    # The flow on the right part failed (say, its round trip missed): no evidence that
+    # it did not move with the left, so it is not split off.
+    valid = ~right
+    out = refine(_labels(left | right), _labels(left), config=CFG, flow=flow, flow_valid=valid)
+    assert out.max() == 1
+    np.testing.assert_array_equal(out == 1, left | right)
+    # With the same flow marked valid, the static right part is split off.
+    assert refine(_labels(left | right), _labels(left), config=CFG, flow=flow).max() == 2
+
+
+def test_uncovered_part_that_rotated_with_the_cluster_stays() -> None:
+    body = _box(20, 60, 20, 100)
+    covered = _box(20, 60, 20, 60)
+    yy, xx = np.mgrid[0:H, 0:W].astype(np.float32)
+    a = np.deg2rad(6.0)
+    flow = np.zeros((H, W, 2), np.float32)
+    # Rotation about the body's left end: the uncovered right end moves 3x the covered
+    # part's median flow and in another direction, as the cluster's affine motion says.
+    flow[..., 0] = (np.cos(a) - 1) * (xx - 20) - np.sin(a) * (yy - 40)
+    flow[..., 1] = np.sin(a) * (xx - 20) + (np.cos(a) - 1) * (yy - 40)
+    out = refine(_labels(body), _labels(covered), config=CFG, flow=flow)
+    assert out.max() == 1
+    np.testing.assert_array_equal(out == 1, body)
+
+
+def _created(labels: np.ndarray) -> Refinement:
+    events = tuple(
+        SegmentEvent(
+            label=k, action="created", parents=(), cluster=k, area=int((labels == k).sum())
+        )
+        for k in range(1, int(labels.max()) + 1)
+    )
+    return Refinement(labels=labels.astype(np.uint16), events=events)
+
+
+def test_two_halves_of_one_rigid_motion_merge() -> None:
+    top, bottom = _box(20, 45, 30, 90), _box(45, 70, 30, 90)
+    yy, xx = np.mgrid[0:H, 0:W].astype(np.float32)
+    a = np.deg2rad(5.0)
+    flow = np.zeros((H, W, 2), np.float32)
+    flow[..., 0] = 4.0 + (np.cos(a) - 1) * (xx - 60) - np.sin(a) * (yy - 45)
+    flow[..., 1] = np.sin(a) * (xx - 60) + (np.cos(a) - 1) * (yy - 45)
+    merged, ev = merge_by_motion(_created(_labels(top, bottom)), flow, config=CFG)
+    assert merged.labels.max() == 1
+    np.testing.assert_array_equal(merged.labels == 1, top | bottom)
+    assert merged.events[0].area == int((top | bottom).sum())
+    assert not ev.distinct
+
+
+def test_neighbours_that_moved_differently_stay_apart_for_good() -> None:
+    a, b = _box(20, 60, 20, 60), _box(20, 60, 60, 100)
+    flow = np.zeros((H, W, 2), np.float32)
+    flow[a] = (6.0, 0.0)
+    flow[b] = (2.0, 3.0)
+    step1, ev = merge_by_motion(_created(_labels(a, b)), flow, config=CFG)
+    assert step1.labels.max() == 2 and ev.is_distinct(1, 2)
+    # Next nudge: both pushed together, exactly alike. The evidence comes along through
+    # the parents and keeps them apart.
+    together = np.zeros((H, W, 2), np.float32)
+    together[a | b] = (5.0, 1.0)
+    events = tuple(
+        SegmentEvent(label=k, action="split", parents=(k,), cluster=k, area=1600) for k in (1, 2)
+    )
+    step2, ev2 = merge_by_motion(
+        Refinement(step1.labels, events), together, evidence=ev, config=CFG
+    )
+    assert step2.labels.max() == 2 and ev2.is_distinct(1, 2)
+    # Without the evidence they would have merged.
+    fresh, _ = merge_by_motion(Refinement(step1.labels, events), together, config=CFG)
+    assert fresh.labels.max() == 1
+
+
+def test_a_segment_that_stayed_while_its_neighbour_moved_never_merges_with_it() -> None:
+    a, b = _box(20, 60, 20, 60), _box(20, 60, 60, 100)
+    # Nudge 1: only a moves (b's pixels are not even a segment yet, i.e. they stayed).
+    alone = np.zeros((H, W, 2), np.float32)
+    alone[a] = (6.0, 0.0)
+    r1, ev = merge_by_motion(_created(_labels(a)), alone, config=CFG)
+    assert ev.history[1] == (1,)
+    # Nudge 2: both pushed alike; b is new, with "stayed" in nudge 1.
+    together = np.zeros((H, W, 2), np.float32)
+    together[a | b] = (5.0, 1.0)
+    events = (
+        SegmentEvent(label=1, action="updated", parents=(1,), cluster=1, area=1600),
+        SegmentEvent(label=2, action="created", parents=(), cluster=2, area=1600),
+    )
+    r2, ev2 = merge_by_motion(Refinement(_labels(a, b), events), together, evidence=ev, config=CFG)
+    assert r2.labels.max() == 2
+    assert ev2.history == {1: (1, 1), 2: (0, 1)} and ev2.is_distinct(1, 2)
+    # Two established segments with no such record merge when they move as one; with
+    # merge_new_only they are left alone.
+    kept = tuple(dataclasses.replace(e, action="updated", parents=(e.label,)) for e in events)
+    no_record = MotionEvidence(set(), {1: (-1,), 2: (-1,)}, 1)
+    out, _ = merge_by_motion(
+        Refinement(_labels(a, b), kept), together, evidence=no_record, config=CFG
+    )
+    assert out.labels.max() == 1
+    strict = dataclasses.replace(CFG, merge_new_only=True)
+    out, _ = merge_by_motion(
+        Refinement(_labels(a, b), kept), together, evidence=no_record, config=strict
+    )
+    assert out.labels.max() == 2
+
+
+def test_motion_evidence_follows_the_parents() -> None:
+    ev = MotionEvidence({(1, 2)})
+    events = [
+        SegmentEvent(label=1, action="updated", parents=(2,), cluster=1, area=100),
+        SegmentEvent(label=2, action="kept", parents=(1,), cluster=0, area=100),
+        SegmentEvent(label=3, action="created", parents=(), cluster=2, area=100),
+    ]
+    carried = ev.carried(events)
+    assert carried.is_distinct(1, 2) and carried.is_distinct(2, 1)
+    assert not carried.is_distinct(1, 3) and not carried.is_distinct(2, 3)
+
+
+def test_regularize_fills_holes_drops_specks_and_keeps_order() -> None:
+    big = _box(20, 60, 20, 60)
+    hole = _box(35, 40, 35, 40)
+    other = _box(20, 60, 70, 110)
+    speck = _box(80, 85, 20, 25)  # 25 px < min_area_px
+    labels = _labels(big & ~hole, other, speck)
+    out = regularize(_created(labels), config=CFG)
+    assert out.labels.max() == 2 and [e.label for e in out.events] == [1, 2]
+    assert (out.labels[hole] == 1).all()  # the hole is filled
+    assert _iou(out.labels == 1, big) > 0.97  # the opening only rounds the corners
+    assert _iou(out.labels == 2, other) > 0.97
+    assert not out.labels[speck].any()
+    assert out.events[0].area == int((out.labels == 1).sum())
+    # A hole that another segment fills is that segment's, not the surrounding one's.
+    inner = _labels(big & ~hole, hole)
+    kept = regularize(_created(inner), config=MaskConfig(min_area_px=10, smooth_radius_px=0))
+    assert (kept.labels[hole] == 2).all()
+
+
+def test_warp_flow_moves_only_the_given_sources() -> None:
+    flow = _const_flow(3.0, 0.0)
+    sources = _box(10, 20, 10, 20)
+    out, valid = warp_flow(flow, sources=sources)
+    np.testing.assert_array_equal(valid, _box(10, 20, 13, 23))
+    np.testing.assert_array_equal(out[valid], np.tile([3.0, 0.0], (100, 1)))
+    assert not out[~valid].any()

@@ -37,6 +37,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Literal
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -227,6 +228,7 @@ class _Perceived:
     policy_valid: NDArray[np.bool_]  # where a flow vector arrived on the after grid
     contact: bool
     timings: StepTimings
+    lost_px: int  # pixels of the pile whose flow failed its round trip (rho > bound)
 
 
 class _Run:
@@ -287,7 +289,7 @@ class _Run:
         # uses it to tell what moved with a cluster, the policy for Σ of Eq. (5).
         # Only vectors near the pile are read (by the segments), and flow that failed its
         # round trip is no evidence of how anything moved.
-        sources = _near(self.pile, labels, motion.labels, margin_px=_ROI_MARGIN_PX)
+        sources = _near(labels, motion.labels, margin_px=_SOURCE_MARGIN_PX)
         if valid is not None:
             sources &= valid
         motion_j, motion_valid = warp_flow(motion.residual_flow, sources=sources)
@@ -309,6 +311,7 @@ class _Run:
         )
         self.evidence = evidence
         self.window = [warp_labels(h, fr.flow) for h in self.window]
+        pile_before = self.pile
         if self.pile is not None:
             self.pile = warp_mask(self.pile, fr.flow) | (refinement.labels > 0)
         self.regions = [warp_mask(m, fr.flow) for m in self.regions]
@@ -316,8 +319,19 @@ class _Run:
         timings = StepTimings(
             flow_s=t2 - t1, segmentation_s=t3 - t2, propagation_s=t4 - t3, robot_s=t1 - t0
         )
+        lost = 0
+        if valid is not None and pile_before is not None:
+            lost = _lost_area(pile_before & ~valid, labels, motion.labels)
         return _Perceived(
-            after, fr, motion, refinement, motion_j, motion_valid, bool(report.contact), timings
+            after,
+            fr,
+            motion,
+            refinement,
+            motion_j,
+            motion_valid,
+            bool(report.contact),
+            timings,
+            lost,
         )
 
     def _segment(
@@ -432,9 +446,10 @@ class _Run:
         return record
 
 
-#: Margin around the pile and the segments within which flow is carried to the next
-#: frame, pixels: more than any motion that DIS still tracks.
-_ROI_MARGIN_PX = 40
+#: Margin around the segments and clusters within which flow is carried to the next
+#: frame, pixels. The segments of the next frame are these warped by the same flow, so
+#: their pixels receive vectors from here; the margin covers the closing of splat holes.
+_SOURCE_MARGIN_PX = 4
 
 
 def _bounding_box(
@@ -455,15 +470,51 @@ def _bounding_box(
     )
 
 
-def _near(
-    pile: NDArray[np.bool_] | None, *label_images: NDArray[np.uint16], margin_px: int
-) -> NDArray[np.bool_]:
-    """:func:`_bounding_box` as a mask (all False if there is nothing)."""
+def _near(*label_images: NDArray[np.uint16], margin_px: int) -> NDArray[np.bool_]:
+    """Pixels within ``margin_px`` of a segment of any of ``label_images``, (H, W) bool."""
     out = np.zeros(label_images[0].shape, bool)
-    box = _bounding_box(pile, *label_images, margin_px=margin_px)
-    if box is not None:
-        out[box] = True
+    box = _bounding_box(None, *label_images, margin_px=margin_px)
+    if box is None:
+        return out
+    union = np.zeros(out[box].shape, np.uint8)
+    for lab in label_images:
+        union |= (lab[box] > 0).view(np.uint8)
+    d = 2 * margin_px + 1
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (d, d))
+    out[box] = cv2.dilate(union, kernel) > 0
     return out
+
+
+#: Occlusion at a moving object's rim also fails the flow's round trip, in a band about
+#: as wide as the motion next to the object's segment. Lost flow counts only away from
+#: the segments (by this much, pixels) and as a solid area (an opening of this radius).
+_LOST_MARGIN_PX = 10
+
+
+def _lost_area(lost: NDArray[np.bool_], *label_images: NDArray[np.uint16]) -> int:
+    """Area of the solid parts of ``lost`` away from the segments, pixels."""
+    near = _near(*label_images, margin_px=_LOST_MARGIN_PX)
+    rest = (lost & ~near).view(np.uint8)
+    if not rest.any():
+        return 0
+    d = 2 * (_LOST_MARGIN_PX // 2) + 1
+    opened = cv2.morphologyEx(
+        rest, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (d, d))
+    )
+    return int(np.count_nonzero(opened))
+
+
+def _inconclusive(p: _Perceived, cfg: NudgeSegConfig) -> bool:
+    """Whether a verification push moved something whose motion could not be seen.
+
+    A push that topples an object gives flow that fails its round trip over the
+    object, so nothing is clustered there and no segment is created or split; the
+    hypothesis is not confirmed by that, it is untested. When at least an object's worth
+    (``masks.min_area_px``) of solid area of the pile, away from the segments, lost its
+    flow, the loop goes back to nudging as after a split, and the next verification
+    tests the region again.
+    """
+    return p.lost_px >= cfg.masks.min_area_px
 
 
 def _rho_in_view(result: FlowResult, *, margin_px: float = 16.0) -> NDArray[np.float32]:
@@ -650,15 +701,24 @@ def run_nudgeseg(
                 tried = []
                 continue
             t0 = time.perf_counter()
+            # From the region's far side into the pile, like N_1 (Eq. (1)): an unexplained
+            # region is mostly table between objects, so its own centroid is no target;
+            # the push crosses the region towards the pile and meets what stands in it.
+            pv, pu = np.nonzero(run.pile)
             point, direction = verification_nudge(
                 region,
                 offset_px=cfg.policy.boundary_offset_px,
                 avoid=labels > 0,
                 not_from=np.array(tried) if tried else None,
+                towards=np.array([pu.mean(), pv.mean()]) if pu.size else None,
             )
             policy_s = time.perf_counter() - t0
             p = run.perceive(before, labels, point, direction, cfg.policy.distance_m)
-            revealed = any(e.action in ("created", "split") for e in p.refinement.events)
+            # Something in the region moved so far that its flow failed: the push was
+            # inconclusive, not a verification (see _inconclusive).
+            revealed = any(
+                e.action in ("created", "split") for e in p.refinement.events
+            ) or _inconclusive(p, cfg)
             run.commit(
                 before,
                 p,
@@ -698,11 +758,13 @@ def run_nudgeseg(
             # descendant: two motion clusters in it, or a cluster plus a static remainder.
             children = [e for e in events if target in e.parents]
             split = len(children) > 1
-            # A verification nudge that reveals an object no segment held yet (a
-            # "created" segment: a neighbour pushed by the verified one) also shows
-            # that the hypothesis was not complete, so it counts like a split: the
-            # unexplained part of the pile split off a new segment.
-            revealed = any(e.action == "created" for e in events)
+            # A verification nudge that splits another segment (the verified one pushed
+            # its neighbour, and part of it stayed) or reveals an object no segment held
+            # yet (a "created" segment) also shows that the hypothesis was not complete,
+            # so it sends the loop back like a split of the verified segment would.
+            revealed = any(e.action in ("created", "split") for e in events) or _inconclusive(
+                p, cfg
+            )
             run.commit(
                 before,
                 p,

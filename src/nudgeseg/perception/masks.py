@@ -111,10 +111,11 @@ class MaskConfig:
     merge: bool = True  # merge adjacent segments that moved together and never apart
     # Only a pair with a segment whose boundary this nudge drew (created or split) may
     # merge: two established segments pushed together are more often two objects.
-    merge_new_only: bool = True
+    merge_new_only: bool = False
     motion_erode_px: int = 4  # segment interiors (eroded this much) carry the motion, px
     min_motion_samples: int = 25  # interior flow samples (stride 2) for a reliable motion
     moved_px: float = 1.0  # a segment moved in a nudge if its median motion is >= this, px
+    static_px: float = 0.5  # and it stayed if its median motion is <= this, px
     same_gap_px: float = 0.75  # motion gap across the shared edge at most this -> one body, px
     distinct_gap_px: float = 1.5  # gap above distinct_gap_px + distinct_gap_rel * |motion|
     distinct_gap_rel: float = 0.15  # -> the two moved apart (never merged again)
@@ -208,7 +209,11 @@ def _splat_sources(
     follows the number of sources, not the image size.
     """
     h, w = sources.shape
-    vs, us = np.nonzero(sources)
+    box = _bounding_box(sources, margin=0)
+    if box is None:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    vs, us = np.nonzero(sources[box])
+    vs, us = vs + box[0].start, us + box[1].start
     f = flow[vs, us]
     tu = np.rint(us + f[:, 0]).astype(np.int64)
     tv = np.rint(vs + f[:, 1]).astype(np.int64)
@@ -266,25 +271,34 @@ def warp_labels(
     """
     labels = check_labels("labels", labels)
     flow = check_flow("flow", flow, shape=labels.shape)
+    return _warp_labels(labels, flow, close_radius_px)
+
+
+def _warp_labels(
+    labels: NDArray[np.uint16], flow: NDArray[np.floating], close_radius_px: int
+) -> NDArray[np.uint16]:
+    """:func:`warp_labels` without the input checks."""
     tgt, src = _splat_sources(flow, labels > 0)
     h, w = labels.shape
     out = np.zeros((h, w), np.uint16)
     out.ravel()[tgt] = labels.ravel()[src]
-    if close_radius_px > 0:
+    area = _bounding_box(out > 0, margin=close_radius_px + 1)
+    if close_radius_px > 0 and area is not None:
         # A disk (a cross at radius 1) rather than a square: a square also fills the
         # concave corner between two touching objects, and on the fake pile of the tests
         # that lowered the mean IoU (0.845 against 0.875 over 30 scenes). The price is
         # that a one-pixel gap in a segment's outermost row stays open.
         kernel = _disk(close_radius_px)
         pad = close_radius_px + 1
-        boxes: list[tuple[slice, slice] | None] = ndimage.find_objects(out)  # type: ignore[assignment]
+        ar, ac = area[0].start, area[1].start
+        boxes: list[tuple[slice, slice] | None] = ndimage.find_objects(out[area])  # type: ignore[assignment]
         for k, sl in enumerate(boxes, start=1):
             if sl is None:
                 continue
-            r0 = max(sl[0].start - pad, 0)
-            r1 = min(sl[0].stop + pad, h)
-            c0 = max(sl[1].start - pad, 0)
-            c1 = min(sl[1].stop + pad, w)
+            r0 = max(sl[0].start + ar - pad, 0)
+            r1 = min(sl[0].stop + ar + pad, h)
+            c0 = max(sl[1].start + ac - pad, 0)
+            c1 = min(sl[1].stop + ac + pad, w)
             win = out[r0:r1, c0:c1]
             closed = cv2.morphologyEx((win == k).astype(np.uint8), cv2.MORPH_CLOSE, kernel)
             win[(closed > 0) & (win == 0)] = k
@@ -299,7 +313,8 @@ def warp_mask(
 ) -> NDArray[np.bool_]:
     """:func:`warp_labels` for a single boolean mask ``(H, W)``."""
     mask = check_mask("mask", mask)
-    return warp_labels(mask.astype(np.uint16), flow, close_radius_px=close_radius_px) > 0
+    flow = check_flow("flow", flow, shape=mask.shape)
+    return _warp_labels(mask.view(np.uint8).astype(np.uint16), flow, close_radius_px) > 0
 
 
 def warp_flow(
@@ -712,31 +727,67 @@ def refine(
 
 @dataclass
 class MotionEvidence:
-    """Pairs of segments of the current hypothesis that were seen to move differently.
+    """What the nudges so far showed about how the segments of a hypothesis moved.
 
     Kept across nudges by the loop and carried from one hypothesis to the next through
-    the parents of each :class:`SegmentEvent`.
+    the parents of each :class:`SegmentEvent`. Two kinds of evidence:
+
+    - ``distinct``: pairs of neighbouring segments whose motions differed across their
+      shared boundary in some nudge (see :func:`merge_by_motion`);
+    - ``history``: per segment, whether it moved (1), stayed (0) or is unknown (-1) in
+      each nudge so far. A segment that stayed while its neighbour moved was seen apart
+      from it even if they were not neighbours then, or if one of them was no segment
+      yet: a new segment comes from pixels that no earlier nudge had moved (they would
+      have been clustered), so its history is "stayed" up to its birth.
     """
 
     distinct: set[tuple[int, int]] = field(default_factory=set)  # (a, b) labels, a < b
+    history: dict[int, tuple[int, ...]] = field(default_factory=dict)  # label -> states
+    n_nudges: int = 0  # nudges recorded in every history
 
     def is_distinct(self, a: int, b: int) -> bool:
         """Whether segments ``a`` and ``b`` were ever seen to move differently."""
-        return (min(a, b), max(a, b)) in self.distinct
+        if (min(a, b), max(a, b)) in self.distinct:
+            return True
+        ha, hb = self.history.get(a), self.history.get(b)
+        if ha is None or hb is None:
+            return False
+        return any(x >= 0 and y >= 0 and x != y for x, y in zip(ha, hb, strict=True))
 
     def carried(self, events: Iterable[SegmentEvent]) -> MotionEvidence:
         """The evidence for a new hypothesis whose segments descend from ours by ``events``.
 
-        Two new segments moved apart if any of their parents did; a segment with no
-        parent (a new one) brings no evidence.
+        Two new segments moved apart if any of their parents did. A segment inherits its
+        parents' history (where they disagree, unknown); one without parents has
+        stayed in every nudge so far.
         """
         evs = list(events)
         out: set[tuple[int, int]] = set()
         for i, ea in enumerate(evs):
             for eb in evs[i + 1 :]:
-                if any(self.is_distinct(p, q) for p in ea.parents for q in eb.parents if p != q):
+                if any(
+                    (min(p, q), max(p, q)) in self.distinct
+                    for p in ea.parents
+                    for q in eb.parents
+                    if p != q
+                ):
                     out.add((min(ea.label, eb.label), max(ea.label, eb.label)))
-        return MotionEvidence(out)
+        history = {
+            e.label: _combine([self.history.get(p, (-1,) * self.n_nudges) for p in e.parents])
+            if e.parents
+            else (0,) * self.n_nudges
+            for e in evs
+        }
+        return MotionEvidence(out, history, self.n_nudges)
+
+
+def _combine(histories: list[tuple[int, ...]]) -> tuple[int, ...]:
+    """Per nudge: the state all known entries agree on, else unknown (-1)."""
+    out = []
+    for states in zip(*histories, strict=True):
+        known = {x for x in states if x >= 0}
+        out.append(known.pop() if len(known) == 1 else -1)
+    return tuple(out)
 
 
 @dataclass(frozen=True)
@@ -888,9 +939,20 @@ def merge_by_motion(
         flow_valid = check_mask("flow_valid", flow_valid, shape=labels.shape)
     cfg = config
     ev = (evidence or MotionEvidence()).carried(refinement.events)
-    if not cfg.merge or len(refinement.events) < 2:
+    if not cfg.merge:
         return refinement, ev
     motions = _segment_motions(labels, flow, flow_valid, cfg)
+    # This nudge's entry of every history: moved, stayed, or unknown in between (and
+    # where the segment's interior has too little reliable flow).
+    for e in refinement.events:
+        m = motions.get(e.label)
+        state = -1
+        if m is not None and m.speed >= cfg.moved_px:
+            state = 1
+        elif m is not None and m.speed <= cfg.static_px:
+            state = 0
+        ev.history[e.label] = ev.history.get(e.label, (-1,) * ev.n_nudges) + (state,)
+    ev.n_nudges += 1
     candidates: list[tuple[float, int, int]] = []
     actions = {e.label: e.action for e in refinement.events}
 
@@ -959,12 +1021,26 @@ def merge_by_motion(
             )
         )
     merged = MotionEvidence(
-        {(min(new_of[a], new_of[b]), max(new_of[a], new_of[b])) for a, b in ev.distinct}
+        {(min(new_of[a], new_of[b]), max(new_of[a], new_of[b])) for a, b in ev.distinct},
+        {
+            new: _combine([ev.history[k] for k in sorted(members[r])])
+            for new, r in enumerate(sorted(members), start=1)
+        },
+        ev.n_nudges,
     )
     return Refinement(labels=lut[labels], events=tuple(events)), merged
 
 
 # --------------------------------------------------------------- shape regularisation
+
+
+def _holes(mask: NDArray[np.bool_]) -> NDArray[np.bool_]:
+    """Pixels of ``mask``'s holes: background not connected to the crop's border."""
+    h, w = mask.shape
+    padded = np.zeros((h + 2, w + 2), np.uint8)
+    padded[1:-1, 1:-1] = mask
+    cv2.floodFill(padded, None, (0, 0), 2)
+    return padded[1:-1, 1:-1] == 0
 
 
 def regularize(refinement: Refinement, *, config: MaskConfig = MaskConfig()) -> Refinement:
@@ -1003,8 +1079,7 @@ def regularize(refinement: Refinement, *, config: MaskConfig = MaskConfig()) -> 
         win = labels[r0:r1, c0:c1]
         seg = win == k
         if config.fill_holes:
-            filled = ndimage.binary_fill_holes(seg)
-            seg = seg | (filled & (win == 0))
+            seg = seg | (_holes(seg) & (win == 0))
         if kernel is not None:
             seg = cv2.morphologyEx(seg.view(np.uint8), cv2.MORPH_OPEN, kernel) > 0
         n, comp, stats, _ = cv2.connectedComponentsWithStats(seg.view(np.uint8), connectivity=8)

@@ -328,6 +328,7 @@ def verification_nudge(
     offset_px: float = PolicyConfig.boundary_offset_px,
     avoid: NDArray[np.bool_] | None = None,
     not_from: NDArray[np.float64] | None = None,
+    towards: NDArray[np.float64] | None = None,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """A push of one segment towards its geometric centre (Sec. II-C).
 
@@ -344,8 +345,10 @@ def verification_nudge(
     offset_px : distance outside the hull vertex where the tool starts, pixels.
     avoid : optional (H, W) bool pixels the start point should not lie on.
     not_from : optional (M, 2) unit push directions already tried (that touched
-        nothing); when any vertex allows it, the push comes from another side, more
-        than 90 degrees away from each.
+        nothing); the push then comes from the side least aligned with any of them
+        (the opposite side after one miss).
+    towards : optional (2,) (u, v) point to push towards instead of the centroid (the
+        start is then the hull vertex farthest from it).
 
     Returns
     -------
@@ -365,6 +368,8 @@ def verification_nudge(
     h, w = mask.shape
     vs, us = np.nonzero(mask)
     centre = np.array([us.mean(), vs.mean()])
+    if towards is not None:
+        centre = np.asarray(towards, dtype=np.float64).reshape(2)
     pts = np.stack([us, vs], axis=1).astype(np.int32)
     hull = cv2.convexHull(pts).reshape(-1, 2).astype(np.float64)
     radial = hull - centre
@@ -379,10 +384,11 @@ def verification_nudge(
         free = ~avoid[np.rint(starts[:, 1]).astype(int), np.rint(starts[:, 0]).astype(int)]
         order = [i for i in order if free[i]] or order
     if not_from is not None:
-        # Another side than the pushes tried already: directions more than 90 degrees
-        # away from each of them.
+        # Another side than the pushes tried already: the vertex whose push direction
+        # (-unit) is least aligned with any of them, the farthest among equals.
         away = np.asarray(not_from, dtype=np.float64).reshape(-1, 2)
-        order = [i for i in order if np.all(away @ -unit[i] < 0.0)] or order
+        alignment = np.max(-unit[order] @ away.T, axis=1)
+        order = [order[int(np.argmin(alignment))]]
     point = starts[order[0]]
     direction = centre - point
     return point, direction / np.linalg.norm(direction)
