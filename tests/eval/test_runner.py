@@ -29,6 +29,7 @@ from nudgeseg.eval.methods import (
 )
 from nudgeseg.eval.runner import (
     LOCK_NAME,
+    NOT_IN_TABLES,
     RESULTS_NAME,
     Block,
     ResultsFile,
@@ -135,8 +136,11 @@ def test_all_covers_every_table(ycb_dir: Path) -> None:
     blocks = all_tables_blocks()
     settings = dataclasses.replace(SMALL, ycb_dir=str(ycb_dir))
     keys = {k for j in plan_jobs(blocks, trials=1, settings=settings) for k in j.keys}
-    # Tables I-II: every method on the four sequences; Table III: 6 noisy settings x 2 flows.
-    assert len(keys) == 4 * len(METHODS) + 6 * 2
+    # Tables I-II: every method but pwc-flow on the four sequences; Table III: 6 noisy
+    # settings x 2 flows.
+    assert NOT_IN_TABLES == ("pwc-flow",)
+    assert len(keys) == 4 * (len(METHODS) - 1) + 6 * 2
+    assert not any(k[2] == "pwc-flow" for k in keys)
     assert ("grassmoss", 0, "oracle-flow", "A30") in keys
 
 

@@ -2,7 +2,7 @@
 
 ``nudgeseg eval --sequence rocks --trials 25 --methods nudgeseg,passive-fh --workers 2
 --out DIR`` runs trials into ``DIR/results.jsonl`` (resumable: run it again to finish a
-killed run); ``nudgeseg eval --all --out DIR`` runs every table (I-III);
+killed run); ``nudgeseg eval --all --out DIR`` runs every table (I-III; every method but pwc-flow);
 ``nudgeseg report DIR`` writes ``DIR/report.md`` and ``DIR/report.html``.
 
 :func:`add_parsers` adds both to the ``nudgeseg`` parser; :func:`main` runs them on their
@@ -39,8 +39,8 @@ def _add_eval_args(p: argparse.ArgumentParser) -> None:
     what.add_argument(
         "--all",
         action="store_true",
-        help="every table: all methods on the four sequences (Tables I-II) and the flow-noise "
-        "study on grassmoss (Table III)",
+        help="every table: all methods but pwc-flow on the four sequences (Tables I-II) and "
+        "the flow-noise study on grassmoss (Table III)",
     )
     what.add_argument(
         "--trials", type=int, default=DEFAULT_TRIALS, help="trials per sequence (seeds 1000+)"
@@ -138,7 +138,7 @@ def build_blocks(args: argparse.Namespace) -> tuple[Any, ...]:
         unknown method or a bad noise setting.
     """
     from nudgeseg.eval.methods import METHODS, TABLE_III_NOISE, NoiseSetting, resolve_methods
-    from nudgeseg.eval.runner import Block, all_tables_blocks
+    from nudgeseg.eval.runner import NOT_IN_TABLES, Block, all_tables_blocks
 
     methods = resolve_methods(args.methods) if args.methods else tuple(METHODS)
     if args.all:
@@ -152,7 +152,10 @@ def build_blocks(args: argparse.Namespace) -> tuple[Any, ...]:
             if ms:
                 blocks.append(dataclasses.replace(b, methods=ms))
         if not blocks:
-            raise ValueError(f"--methods {args.methods!r} leaves nothing of --all to run")
+            raise ValueError(
+                f"--methods {args.methods!r} leaves nothing of --all to run (--all leaves out "
+                f"{', '.join(NOT_IN_TABLES)}; run those with --sequence)"
+            )
         return tuple(blocks)
     if not args.sequence:
         raise ValueError("give --sequence NAME (or several) or --all")

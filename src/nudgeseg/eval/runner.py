@@ -92,6 +92,7 @@ __all__ = [
     "EvalSummary",
     "Job",
     "ResultsFile",
+    "NOT_IN_TABLES",
     "all_tables_blocks",
     "execute_job",
     "plan_jobs",
@@ -126,14 +127,21 @@ class Block:
     noises: tuple[NoiseSetting, ...] = (NoiseSetting(),)  # flow noise (passive: none only)
 
 
+#: Methods ``--all`` leaves out: ``pwc-flow`` is in none of Tables I-III (it compares
+#: our learned flow with DIS, docs/flow.md) and costs 7-20x a DIS trial on a CPU, which
+#: would triple the run; ``--methods pwc-flow`` runs it on the same trials.
+NOT_IN_TABLES: tuple[str, ...] = ("pwc-flow",)
+
+
 def all_tables_blocks() -> tuple[Block, ...]:
-    """``--all``: Tables I-II (every method on the four sequences) and Table III.
+    """``--all``: Tables I-II (every method but :data:`NOT_IN_TABLES` on the four
+    sequences) and Table III.
 
     Table III is NudgeSeg with DIS and with oracle flow on ``grassmoss`` under each
     ε_M and ε_A of the paper; its "No Error" column is the first block's.
     """
     return (
-        Block(TABLE_SEQUENCES, tuple(METHODS)),
+        Block(TABLE_SEQUENCES, tuple(m for m in METHODS if m not in NOT_IN_TABLES)),
         Block(("grassmoss",), ("nudgeseg", "oracle-flow"), TABLE_III_NOISE[1:]),
     )
 
