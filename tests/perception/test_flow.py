@@ -150,6 +150,29 @@ def test_oracle_flow_calls_lookup_with_indices_and_flags_invalid() -> None:
     # The flow is passed through (invalid pixels keep their true motion); rho flags them.
     assert np.all(res.flow == 3.0)
     assert np.all(res.uncertainty[:, :10] == 50.0) and np.all(res.uncertainty[:, 10:] == 0.0)
+    # (constant flow: no motion boundary, so valid pixels have rho 0)
+
+
+def test_oracle_rho_marks_both_sides_of_a_motion_boundary() -> None:
+    # A square moving 3 px right over a static background: rho is the motion difference
+    # within edge_radius_px of the square's edge, on both sides, and zero elsewhere.
+    gt = np.zeros((H, W, 2), np.float32)
+    gt[20:40, 30:50, 0] = 3.0
+    valid = np.ones((H, W), bool)
+    img = np.zeros((H, W), np.uint8)
+    res = OracleFlow(lambda i, j: (gt, valid), edge_radius_px=4).estimate(
+        frame(img, 0), frame(img, 1)
+    )
+    rho = res.uncertainty
+    assert rho[30, 27] == pytest.approx(3.0) and rho[30, 32] == pytest.approx(3.0)  # left edge
+    assert rho[30, 47] == pytest.approx(3.0) and rho[30, 52] == pytest.approx(3.0)  # right edge
+    assert rho[30, 40] == 0.0 and rho[30, 20] == 0.0 and rho[5, 5] == 0.0
+    plain = OracleFlow(lambda i, j: (gt, valid), edge_radius_px=0).estimate(
+        frame(img, 0), frame(img, 1)
+    )
+    assert not plain.uncertainty.any()
+    with pytest.raises(ValueError, match="edge_radius_px"):
+        OracleFlow(lambda i, j: (gt, valid), edge_radius_px=-1)
 
 
 def test_registry() -> None:

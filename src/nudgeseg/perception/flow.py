@@ -268,22 +268,41 @@ class OracleFlow:
     ``index`` fields. A method that uses it is an oracle variant and must be named so.
 
     Pixels the ground truth marks invalid (occluded in frame j, or leaving the image)
-    have no visible correspondence: their rho is ``invalid_uncertainty`` and valid pixels
-    get rho 0. Occlusion is exactly what rho is meant to flag (Sec. II-A), so this is the
-    ideal rho in the same sense the flow is the ideal flow. Their flow is kept as the
-    lookup gives it (the simulator's is the point's true motion), so that callers can
+    have no visible correspondence: their rho is ``invalid_uncertainty``. Valid pixels
+    get the flow's local discontinuity, the range (max - min, per component, then the
+    norm) of the true flow within ``edge_radius_px``: zero inside a surface, the motion
+    difference at a motion boundary. That is the ideal rho in the same sense the flow is
+    the ideal flow: the paper's rho (Sec. II-A) is a network's aleatoric uncertainty, high
+    at occlusions *and* on both sides of every motion boundary, where a pixel's flow is
+    ambiguous at the resolution of any estimator. Occlusion alone is not enough: a
+    sideways camera move occludes only one side of each object, a band one or two pixels
+    wide at the YCB camera, and the active step's morphology erases it, so an
+    occlusion-only rho found almost no pile (pile IoU 0.01-0.04 in 15 of 25 YCB
+    evaluation trials of ``--all``, which then nudged nothing). The flow itself is kept as
+    the lookup gives it (the simulator's is the point's true motion), so that callers can
     tell a pixel leaving the view (its flow points outside) from an occluded one.
     """
 
     name = "oracle"
 
-    def __init__(self, lookup: FlowLookup, *, invalid_uncertainty: float = 100.0) -> None:
+    def __init__(
+        self,
+        lookup: FlowLookup,
+        *,
+        invalid_uncertainty: float = 100.0,
+        edge_radius_px: int = 4,
+    ) -> None:
         if not callable(lookup):
             raise ValueError(f"lookup must be callable (i, j) -> (flow, valid), got {lookup!r}")
         if not (np.isfinite(invalid_uncertainty) and invalid_uncertainty > 0):
             raise ValueError(f"invalid_uncertainty must be > 0, got {invalid_uncertainty}")
+        if isinstance(edge_radius_px, bool) or not isinstance(edge_radius_px, int | np.integer):
+            raise ValueError(f"edge_radius_px must be an integer >= 0, got {edge_radius_px!r}")
+        if edge_radius_px < 0:
+            raise ValueError(f"edge_radius_px must be an integer >= 0, got {edge_radius_px}")
         self.lookup = lookup
         self.invalid_uncertainty = float(invalid_uncertainty)
+        self.edge_radius_px = int(edge_radius_px)
 
     def estimate(self, reference: Frame, moving: Frame) -> FlowResult:
         """Ground-truth flow from frame ``reference.index`` to ``moving.index``.
@@ -297,7 +316,14 @@ class OracleFlow:
         shape = reference.image.shape
         valid = check_mask("valid (from lookup)", np.asarray(valid), shape)
         flow = check_flow("flow (from lookup)", flow, shape)
-        rho = np.where(valid, 0.0, self.invalid_uncertainty).astype(np.float32)
+        edge = np.zeros(shape, np.float32)
+        if self.edge_radius_px > 0:
+            d = 2 * self.edge_radius_px + 1
+            kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (d, d))
+            f = np.ascontiguousarray(flow, dtype=np.float32)
+            spread = cv2.dilate(f, kernel) - cv2.erode(f, kernel)
+            edge = np.hypot(spread[..., 0], spread[..., 1]).astype(np.float32)
+        rho = np.where(valid, edge, self.invalid_uncertainty).astype(np.float32)
         return FlowResult(flow=flow, uncertainty=rho)
 
 
