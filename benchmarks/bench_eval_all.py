@@ -4,10 +4,11 @@ Runs every table (Tables I-II: all methods on the four sequences; Table III: flo
 on grassmoss) with ``--trials`` trials at 800 x 600, writes the report and prints the
 wall time, the time each method took (summed over workers) and Tables I-III as Markdown
 for the README. Goal (issue): <= 45 min on a 2-core machine for the four sequences x 25
-trials of NudgeSeg; ``--methods nudgeseg`` times exactly that.
+trials of NudgeSeg; ``--methods nudgeseg --no-table3`` times exactly that (without
+``--no-table3`` the Table III noise trials of nudgeseg come along).
 
     python benchmarks/bench_eval_all.py --out /tmp/nudgeseg-all [--workers 2] [--trials 25]
-        [--methods nudgeseg] [--ycb-dir ../shared/data/ycb]
+        [--methods nudgeseg] [--no-table3] [--ycb-dir ../shared/data/ycb]
 
 A run folder that already holds results is resumed, and the wall time then covers only
 the remainder (the script says so); use a fresh folder to time the whole.
@@ -42,6 +43,9 @@ def main() -> None:
     ap.add_argument("--height", type=int, default=600)
     ap.add_argument("--max-nudges", type=int, default=None)
     ap.add_argument(
+        "--no-table3", action="store_true", help="Tables I-II only (no flow-noise trials)"
+    )
+    ap.add_argument(
         "--ycb-dir",
         default=os.environ.get(
             "NUDGESEG_YCB_DIR", os.path.join(os.path.dirname(__file__), "../../shared/data/ycb")
@@ -62,6 +66,8 @@ def main() -> None:
     )
     settings = build_settings(ns)
     blocks = build_blocks(ns)
+    if args.no_table3:
+        blocks = tuple(b for b in blocks if all(n.key == "none" for n in b.noises))
     resumed = (Path(args.out) / RESULTS_NAME).is_file()
     print(
         f"nudgeseg eval --all: {args.trials} trials, {args.width}x{args.height}, "
