@@ -129,7 +129,7 @@ class Block:
 
 #: Methods ``--all`` leaves out: ``pwc-flow`` is in none of Tables I-III (it compares
 #: our learned flow with DIS, docs/flow.md) and costs 3-10x a DIS trial on a CPU, which
-#: would triple the run; ``--methods pwc-flow`` runs it on the same trials.
+#: would nearly double the run; ``--methods pwc-flow`` runs it on the same trials.
 NOT_IN_TABLES: tuple[str, ...] = ("pwc-flow",)
 
 
