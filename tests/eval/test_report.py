@@ -145,6 +145,9 @@ def test_small_evaluation_end_to_end(tmp_path: Path) -> None:
             assert field in r
         assert 0.0 <= r["iou"] <= 1.0 and r["seed"] == 1000 + r["trial"]
         assert (tmp_path / r["trial_dir"] / "final.png").is_file()
+        assert (tmp_path / r["trial_dir"] / "run.gif").is_file()
+        # Evaluations leave out the full-size picture of every nudge (run.gif has them).
+        assert not list((tmp_path / r["trial_dir"]).glob("step_*.png"))
         if r["method"] == "passive-fh":
             assert r["initial_frame_ok"]
             assert 0 <= r["best_index"] < r["frames_scored"]

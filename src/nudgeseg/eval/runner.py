@@ -11,6 +11,9 @@ Layout of a run folder ``DIR``
   one folder never mixes incomparable numbers.
 - ``trials/<sequence>/t<trial>/<method>[@<noise>]/``: each trial's pictures
   (``first.png``, ``final.png`` = masks beside ground truth, ``run.gif``, labels, ...).
+  The full-size picture of every nudge (``step_NN.png``) is left out: at 800x600 it made
+  ``--all`` write 26 GB; ``run.gif`` shows every step, and ``nudgeseg run`` with the
+  trial's objects and seed writes them all.
 
 Resume
 ------
@@ -331,7 +334,7 @@ def execute_job(job: Job, out: str | Path) -> list[dict[str, Any]]:
         t0 = time.perf_counter()
         try:
             folder = _fresh_dir(out / trial_dir(job.sequence.name, job.trial, m, job.noise.key))
-            outcome = run_trial(method_spec(m, base), out=folder)
+            outcome = run_trial(method_spec(m, base), out=folder, step_pictures=False)
             write_active_pictures(outcome, folder)
             rows.append(_ok_row(job, m, active_run(outcome)))
             if m == "nudgeseg":

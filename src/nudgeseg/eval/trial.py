@@ -169,12 +169,17 @@ class _Recorder:
 
 
 def run_trial(
-    spec: TrialSpec, *, out: str | Path | None = None, progress: bool = False
+    spec: TrialSpec,
+    *,
+    out: str | Path | None = None,
+    progress: bool = False,
+    step_pictures: bool = True,
 ) -> TrialOutcome:
     """Build the scene, run NudgeSeg through the simulated robot, score the result.
 
     With ``out`` the trial's files (labels, result, steps, pictures, animation) are
-    written there.
+    written there; ``step_pictures=False`` leaves out the full-size ``step_NN.png`` of
+    every nudge (about 1.7 MB each at 800x600; ``run.gif`` still shows every step).
     """
     t0 = time.perf_counter()
     world_cfg = spec.world
@@ -223,7 +228,7 @@ def run_trial(
             initial_frame=robot.frames[min(1, len(robot.frames) - 1)],
         )
         if out is not None:
-            write_trial(outcome, rec, Path(out))
+            write_trial(outcome, rec, Path(out), step_pictures=step_pictures)
         return outcome
     finally:
         world.close()
@@ -238,8 +243,11 @@ def _step_json(r: StepRecord) -> dict[str, Any]:
     return io.to_jsonable(d)
 
 
-def write_trial(outcome: TrialOutcome, rec: _Recorder, out: Path) -> None:
-    """Write labels, ground truth, result/steps JSON and the pictures of a trial."""
+def write_trial(
+    outcome: TrialOutcome, rec: _Recorder, out: Path, *, step_pictures: bool = True
+) -> None:
+    """Write labels, ground truth, result/steps JSON and the pictures of a trial
+    (``step_NN.png`` only with ``step_pictures``)."""
     import imageio.v3 as iio
 
     out = io.ensure_dir(out)
@@ -280,9 +288,11 @@ def write_trial(outcome: TrialOutcome, rec: _Recorder, out: Path) -> None:
             before.image, None, arrow=(rec_step.point_px, rec_step.direction_px), text="nudge"
         )
         shown_after = viz.overlay(after.image, labels, text=caption)
-        io.write_png(
-            out / f"step_{rec_step.index:02d}.png", np.concatenate([shown_before, shown_after], 1)
-        )
+        if step_pictures:
+            io.write_png(
+                out / f"step_{rec_step.index:02d}.png",
+                np.concatenate([shown_before, shown_after], 1),
+            )
         frames_gif.append(shown_before)
         frames_gif.append(shown_after)
     final = viz.overlay(res.frame.image, res.labels, text="final segmentation")
