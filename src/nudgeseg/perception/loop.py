@@ -504,6 +504,16 @@ def _lost_area(lost: NDArray[np.bool_], *label_images: NDArray[np.uint16]) -> in
     return int(np.count_nonzero(opened))
 
 
+def _incomplete(p: _Perceived, cfg: NudgeSegConfig) -> bool:
+    """Whether a verification push showed the hypothesis incomplete: it split a segment
+    (the pushed one moved its neighbour and part of that stayed), revealed an object no
+    segment held yet (a "created" segment), or was :func:`_inconclusive`. Either sends the
+    loop back to nudging, like a split of the verified segment."""
+    return any(e.action in ("created", "split") for e in p.refinement.events) or _inconclusive(
+        p, cfg
+    )
+
+
 def _inconclusive(p: _Perceived, cfg: NudgeSegConfig) -> bool:
     """Whether a verification push moved something whose motion could not be seen.
 
@@ -714,11 +724,7 @@ def run_nudgeseg(
             )
             policy_s = time.perf_counter() - t0
             p = run.perceive(before, labels, point, direction, cfg.policy.distance_m)
-            # Something in the region moved so far that its flow failed: the push was
-            # inconclusive, not a verification (see _inconclusive).
-            revealed = any(
-                e.action in ("created", "split") for e in p.refinement.events
-            ) or _inconclusive(p, cfg)
+            revealed = _incomplete(p, cfg)
             run.commit(
                 before,
                 p,
@@ -758,13 +764,7 @@ def run_nudgeseg(
             # descendant: two motion clusters in it, or a cluster plus a static remainder.
             children = [e for e in events if target in e.parents]
             split = len(children) > 1
-            # A verification nudge that splits another segment (the verified one pushed
-            # its neighbour, and part of it stayed) or reveals an object no segment held
-            # yet (a "created" segment) also shows that the hypothesis was not complete,
-            # so it sends the loop back like a split of the verified segment would.
-            revealed = any(e.action in ("created", "split") for e in events) or _inconclusive(
-                p, cfg
-            )
+            revealed = _incomplete(p, cfg)
             run.commit(
                 before,
                 p,

@@ -60,7 +60,7 @@ Two cases the algorithm does not spell out:
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -274,6 +274,29 @@ def warp_labels(
     return _warp_labels(labels, flow, close_radius_px)
 
 
+def _segment_windows(
+    labels: NDArray[np.uint16], pad: int, area: tuple[slice, slice] | None = None
+) -> Iterator[tuple[int, tuple[slice, slice]]]:
+    """Each segment ``k`` of ``labels`` with its bounding box grown by ``pad`` pixels and
+    clipped to the image. ``area`` (a box holding every segment) only narrows the search.
+    The boxes are found before the first is yielded, so callers may edit ``labels``."""
+    h, w = labels.shape
+    r, c = (area[0].start, area[1].start) if area is not None else (0, 0)
+    boxes: list[tuple[slice, slice] | None] = ndimage.find_objects(  # type: ignore[assignment]
+        labels[area] if area is not None else labels
+    )
+    for k, box in enumerate(boxes, start=1):
+        if box is None:
+            continue
+        yield (
+            k,
+            (
+                slice(max(box[0].start + r - pad, 0), min(box[0].stop + r + pad, h)),
+                slice(max(box[1].start + c - pad, 0), min(box[1].stop + c + pad, w)),
+            ),
+        )
+
+
 def _warp_labels(
     labels: NDArray[np.uint16], flow: NDArray[np.floating], close_radius_px: int
 ) -> NDArray[np.uint16]:
@@ -289,17 +312,8 @@ def _warp_labels(
         # that lowered the mean IoU (0.845 against 0.875 over 30 scenes). The price is
         # that a one-pixel gap in a segment's outermost row stays open.
         kernel = _disk(close_radius_px)
-        pad = close_radius_px + 1
-        ar, ac = area[0].start, area[1].start
-        boxes: list[tuple[slice, slice] | None] = ndimage.find_objects(out[area])  # type: ignore[assignment]
-        for k, sl in enumerate(boxes, start=1):
-            if sl is None:
-                continue
-            r0 = max(sl[0].start + ar - pad, 0)
-            r1 = min(sl[0].stop + ar + pad, h)
-            c0 = max(sl[1].start + ac - pad, 0)
-            c1 = min(sl[1].stop + ac + pad, w)
-            win = out[r0:r1, c0:c1]
+        for k, box in _segment_windows(out, close_radius_px + 1, area):
+            win = out[box]
             closed = cv2.morphologyEx((win == k).astype(np.uint8), cv2.MORPH_CLOSE, kernel)
             win[(closed > 0) & (win == 0)] = k
     return out
@@ -854,16 +868,11 @@ def _contacts(
 ) -> dict[tuple[int, int], NDArray[np.float64]]:
     """Where neighbouring segments touch: for each pair (a < b), the (u, v) pixels of
     either segment within ``reach_px`` of the other, (N, 2) float64."""
-    h, w = labels.shape
     kernel = _disk(max(reach_px, 1))
     found: dict[tuple[int, int], list[NDArray[np.float64]]] = {}
-    boxes: list[tuple[slice, slice] | None] = ndimage.find_objects(labels)  # type: ignore[assignment]
-    for k, box in enumerate(boxes, start=1):
-        if box is None:
-            continue
-        r0, r1 = max(box[0].start - reach_px, 0), min(box[0].stop + reach_px, h)
-        c0, c1 = max(box[1].start - reach_px, 0), min(box[1].stop + reach_px, w)
-        win = labels[r0:r1, c0:c1]
+    for k, box in _segment_windows(labels, reach_px):
+        r0, c0 = box[0].start, box[1].start
+        win = labels[box]
         grown = cv2.dilate((win == k).astype(np.uint8), kernel) > 0
         near = np.where(grown & (win != k), win, 0)
         vs, us = np.nonzero(near)
@@ -1066,17 +1075,11 @@ def regularize(refinement: Refinement, *, config: MaskConfig = MaskConfig()) -> 
     labels = check_labels("refinement.labels", refinement.labels)
     if not (config.fill_holes or config.smooth_radius_px > 0) or not labels.any():
         return refinement
-    h, w = labels.shape
     pad = max(config.smooth_radius_px, 1) + 1
     kernel = _disk(config.smooth_radius_px) if config.smooth_radius_px > 0 else None
     out = np.zeros_like(labels)
-    boxes: list[tuple[slice, slice] | None] = ndimage.find_objects(labels)  # type: ignore[assignment]
-    for k, box in enumerate(boxes, start=1):
-        if box is None:
-            continue
-        r0, r1 = max(box[0].start - pad, 0), min(box[0].stop + pad, h)
-        c0, c1 = max(box[1].start - pad, 0), min(box[1].stop + pad, w)
-        win = labels[r0:r1, c0:c1]
+    for k, box in _segment_windows(labels, pad):
+        win = labels[box]
         seg = win == k
         if config.fill_holes:
             seg = seg | (_holes(seg) & (win == 0))
@@ -1085,7 +1088,7 @@ def regularize(refinement: Refinement, *, config: MaskConfig = MaskConfig()) -> 
         n, comp, stats, _ = cv2.connectedComponentsWithStats(seg.view(np.uint8), connectivity=8)
         big = np.flatnonzero(stats[:, cv2.CC_STAT_AREA] >= config.min_area_px)
         seg = np.isin(comp, big[big > 0])
-        target = out[r0:r1, c0:c1]
+        target = out[box]
         target[seg & (target == 0)] = k
     areas = np.bincount(out.ravel(), minlength=int(labels.max()) + 1)
     lut = np.zeros(areas.size, np.uint16)
