@@ -137,6 +137,14 @@ class _ZeroFlow:
         return FlowResult(np.zeros((h, w, 2), np.float32), rho)
 
 
+def lab(*masks: np.ndarray) -> np.ndarray:
+    """A label image with segment k = masks[k-1] (later masks win)."""
+    out = np.zeros(masks[0].shape, np.uint16)
+    for k, m in enumerate(masks, start=1):
+        out[m] = k
+    return out
+
+
 def test_a_split_on_verification_sends_the_loop_back_to_nudging(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
@@ -145,12 +153,6 @@ def test_a_split_on_verification_sends_the_loop_back_to_nudging(
     b = np.zeros((240, 320), bool)
     a[80:120, 120:160] = True
     b[80:120, 160:200] = True
-
-    def lab(*masks: np.ndarray) -> np.ndarray:
-        out = np.zeros((240, 320), np.uint16)
-        for k, m in enumerate(masks, start=1):
-            out[m] = k
-        return out
 
     script = [lab(a | b), lab(a | b), lab(a, b), lab(a, b), lab(a), lab(b)]
     calls = iter(script)
@@ -251,12 +253,6 @@ def test_verification_nudges_the_unexplained_pile_and_resumes_on_a_new_object(
     c = np.zeros((240, 320), bool)
     a[80:120, 120:160] = True
     c[130:170, 170:210] = True
-
-    def lab(*masks: np.ndarray) -> np.ndarray:
-        out = np.zeros((240, 320), np.uint16)
-        for k, m in enumerate(masks, start=1):
-            out[m] = k
-        return out
 
     calls = {"n": 0}
 
