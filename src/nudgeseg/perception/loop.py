@@ -32,6 +32,7 @@ caller.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -119,6 +120,30 @@ class NudgeSegConfig:
     propagation: bool = True  # ablation: False merges with the *unwarped* previous masks
     single_large_nudge: bool = False  # ablation (0-MMS regime): one large nudge, no repeats
     large_nudge_distance_m: float = 0.05  # push length in single_large_nudge mode, metres
+
+    @classmethod
+    def paper(cls) -> NudgeSegConfig:
+        """The method as printed: every addition beyond the paper switched off.
+
+        What "as printed" means where the paper is vague is written at each switch;
+        the thresholds the paper leaves to the user (τ_d, τ_M, τ_A, τ_H, τ, push
+        lengths, the nudge budget) keep their tuned values.
+        """
+        d = cls()
+        return dataclasses.replace(
+            d,
+            cluster=dataclasses.replace(
+                d.cluster,
+                compensate_camera=False,
+                halo_removal=False,
+                max_motions=1,
+                refine_band_px=0,
+            ),
+            masks=dataclasses.replace(d.masks, merge=False, fill_holes=False, smooth_radius_px=0),
+            policy=dataclasses.replace(d.policy, explore_unexplained=False),
+            max_flow_uncertainty=None,
+            roi_margin_px=None,
+        )
 
     def __post_init__(self) -> None:
         if len(self.camera_translation_m) != 3 or not np.all(
