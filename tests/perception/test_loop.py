@@ -11,13 +11,14 @@ import pytest
 from fake_robot import FakeRobot
 
 import nudgeseg.perception as perception
-import nudgeseg.perception.loop as loop_module
 from nudgeseg.perception.cluster import MotionSegmentation
 from nudgeseg.perception.flow import DISConfig, DISFlow, FlowResult
 from nudgeseg.perception.loop import LoopHooks, NudgeSegConfig, run_nudgeseg
 from nudgeseg.perception.masks import iou_matrix, mean_iou
 from nudgeseg.perception.pile import PileConfig
 from nudgeseg.perception.policy import PolicyConfig
+from nudgeseg.perception.segmenter import DBSCANSegmenter, MotionSegmenter
+from nudgeseg.perception.termination import TerminationConfig
 from nudgeseg.robot.interface import Frame, Robot
 
 # The fake sees the table at 1000 px/m. Its blobs are ~50 px across, so nudges of 12 mm
@@ -145,9 +146,24 @@ def lab(*masks: np.ndarray) -> np.ndarray:
     return out
 
 
-def test_a_split_on_verification_sends_the_loop_back_to_nudging(
-    monkeypatch: pytest.MonkeyPatch,
-) -> None:
+class _Scripted:
+    """A motion segmenter that returns scripted label images, one per nudge."""
+
+    name = "scripted"
+
+    def __init__(self, script) -> None:  # type: ignore[no-untyped-def]
+        self.script = script  # callable: call number (1, 2, ...) -> labels
+        self.calls = 0
+        self.rois: list[object] = []
+
+    def segment(self, before, after, flow, *, valid=None, roi=None) -> MotionSegmentation:  # type: ignore[no-untyped-def]
+        self.calls += 1
+        self.rois.append(roi)
+        labels = self.script(self.calls)
+        return MotionSegmentation(labels, labels > 0, np.zeros_like(flow), np.eye(3))
+
+
+def test_a_split_on_verification_sends_the_loop_back_to_nudging() -> None:
     """Scripted motion clusters: a pair found as one segment splits when verified."""
     a = np.zeros((240, 320), bool)
     b = np.zeros((240, 320), bool)
@@ -155,24 +171,17 @@ def test_a_split_on_verification_sends_the_loop_back_to_nudging(
     b[80:120, 160:200] = True
 
     script = [lab(a | b), lab(a | b), lab(a, b), lab(a, b), lab(a), lab(b)]
-    calls = iter(script)
-
-    def scripted(reference_image, moving_image, flow, **kwargs) -> MotionSegmentation:  # type: ignore[no-untyped-def]
-        labels = next(calls)
-        return MotionSegmentation(labels, labels > 0, np.zeros_like(flow), np.eye(3))
-
-    monkeypatch.setattr(loop_module, "segment_motion", scripted)
-    # The scripted clusters are whole frames, so the loop must not crop them; the script
-    # has no cluster for a nudge of the unexplained pile, so that is not verified; and
-    # the squares keep their corners (no smoothing opening).
+    segmenter = _Scripted(lambda n: script[n - 1])
+    # The script has no cluster for a nudge of the unexplained pile, so that is not
+    # verified; and the squares keep their corners (no smoothing opening).
     config = dataclasses.replace(
         FAKE_CONFIG,
-        n_compare=1,
-        roi_margin_px=None,
-        policy=dataclasses.replace(FAKE_CONFIG.policy, explore_unexplained=False),
+        termination=TerminationConfig(n_compare=1, explore_unexplained=False),
         masks=dataclasses.replace(FAKE_CONFIG.masks, smooth_radius_px=0),
     )
-    res = run_nudgeseg(FakeRobot(n_blobs=2, seed=0), _ZeroFlow(), config=config)
+    res = run_nudgeseg(
+        FakeRobot(n_blobs=2, seed=0), _ZeroFlow(), config=config, segmenter=segmenter
+    )
     kinds = [s.kind for s in res.steps]
     assert kinds == [
         "active",
@@ -208,7 +217,7 @@ def test_without_verification_the_loop_stops_at_convergence() -> None:
     res = run_nudgeseg(FakeRobot(n_blobs=3, seed=0), _flow(), config=config)
     assert res.termination == "converged"
     assert all(s.kind != "verification" for s in res.steps)
-    assert res.steps[-1].convergence <= config.tau_converge
+    assert res.steps[-1].convergence <= config.termination.tau_converge
 
 
 def test_an_empty_table_has_no_pile() -> None:
@@ -222,10 +231,8 @@ def test_bad_config_names_the_field() -> None:
         NudgeSegConfig(max_nudges=0)
     with pytest.raises(ValueError, match="camera_translation_m"):
         NudgeSegConfig(camera_translation_m=(0.0, 0.0, 0.0))
-    with pytest.raises(ValueError, match="n_compare"):
-        NudgeSegConfig(n_compare=0)
-    with pytest.raises(ValueError, match="tau_converge"):
-        NudgeSegConfig(tau_converge=1.0)
+    with pytest.raises(ValueError, match="roi_margin_px"):
+        NudgeSegConfig(roi_margin_px=-1)
 
 
 def test_perception_imports_no_simulator_files_or_argparse() -> None:
@@ -244,9 +251,7 @@ def test_perception_imports_no_simulator_files_or_argparse() -> None:
                 )
 
 
-def test_verification_nudges_the_unexplained_pile_and_resumes_on_a_new_object(
-    monkeypatch: pytest.MonkeyPatch,
-) -> None:
+def test_verification_nudges_the_unexplained_pile_and_resumes_on_a_new_object() -> None:
     """Scripted clusters: the pile holds an object no segment explains; verifying the
     unexplained part of the pile moves it, which sends the loop back to nudging."""
     a = np.zeros((240, 320), bool)
@@ -254,22 +259,15 @@ def test_verification_nudges_the_unexplained_pile_and_resumes_on_a_new_object(
     a[80:120, 120:160] = True
     c[130:170, 170:210] = True
 
-    calls = {"n": 0}
-
-    def scripted(reference_image, moving_image, flow, **kwargs) -> MotionSegmentation:  # type: ignore[no-untyped-def]
-        calls["n"] += 1
-        labels = lab(a) if calls["n"] <= 2 else lab(a, c)
-        return MotionSegmentation(labels, labels > 0, np.zeros_like(flow), np.eye(3))
-
-    monkeypatch.setattr(loop_module, "segment_motion", scripted)
+    segmenter = _Scripted(lambda n: lab(a) if n <= 2 else lab(a, c))
     config = dataclasses.replace(
         FAKE_CONFIG,
-        n_compare=1,
-        roi_margin_px=None,
-        policy=dataclasses.replace(FAKE_CONFIG.policy, unexplained_attempts=1),
+        termination=TerminationConfig(n_compare=1, unexplained_attempts=1),
         masks=dataclasses.replace(FAKE_CONFIG.masks, smooth_radius_px=0),
     )
-    res = run_nudgeseg(FakeRobot(n_blobs=2, seed=0), _ZeroFlow(), config=config)
+    res = run_nudgeseg(
+        FakeRobot(n_blobs=2, seed=0), _ZeroFlow(), config=config, segmenter=segmenter
+    )
     reasons = [s.reason for s in res.steps]
     # Active step, one interactive nudge (converged), then the unexplained pile first.
     assert reasons[:3] == ["first_nudge", res.steps[1].reason, "verification_unexplained"]
@@ -283,3 +281,226 @@ def test_verification_nudges_the_unexplained_pile_and_resumes_on_a_new_object(
     # outside segment a.
     p, d = res.steps[2].point_px, res.steps[2].direction_px
     assert not a[int(round(p[1])), int(round(p[0]))] and abs(np.linalg.norm(d) - 1) < 1e-9
+
+
+# ------------------------------------------------- behaviour of the loop's parts
+
+
+class _ScriptedFlow:
+    """Flow and rho given per call (call 1 is the active step's)."""
+
+    name = "scripted"
+
+    def __init__(self, flow_of, rho_of) -> None:  # type: ignore[no-untyped-def]
+        self.flow_of, self.rho_of, self.calls = flow_of, rho_of, 0
+
+    def estimate(self, reference: Frame, moving: Frame) -> FlowResult:
+        self.calls += 1
+        shape = reference.image.shape
+        return FlowResult(self.flow_of(self.calls, shape), self.rho_of(self.calls, shape))
+
+
+def _ring_rho(call: int, shape: tuple[int, int]) -> np.ndarray:
+    """The rho of _ZeroFlow: a square ring, so the pile is the square 60:180 x 100:220."""
+    return _ZeroFlow().estimate(_frame(shape), _frame(shape)).uncertainty
+
+
+def _zero_flow(call: int, shape: tuple[int, int]) -> np.ndarray:
+    return np.zeros((*shape, 2), np.float32)
+
+
+def _frame(shape: tuple[int, int]) -> Frame:
+    robot = FakeRobot(n_blobs=0, seed=0)
+    f = robot.observe()
+    assert f.image.shape == shape
+    return f
+
+
+def _square(v0: int, u0: int, size: int = 40) -> np.ndarray:
+    m = np.zeros((240, 320), bool)
+    m[v0 : v0 + size, u0 : u0 + size] = True
+    return m
+
+
+SCRIPTED = dataclasses.replace(
+    FAKE_CONFIG,
+    termination=TerminationConfig(n_compare=1, explore_unexplained=False),
+    masks=dataclasses.replace(FAKE_CONFIG.masks, smooth_radius_px=0),
+)
+
+
+def test_flow_above_the_uncertainty_bound_is_not_clustered() -> None:
+    seen: list[np.ndarray | None] = []
+
+    class Recording(_Scripted):
+        def segment(self, before, after, flow, *, valid=None, roi=None) -> MotionSegmentation:  # type: ignore[no-untyped-def]
+            seen.append(valid)
+            return super().segment(before, after, flow, valid=valid, roi=roi)
+
+    a = _square(80, 120)
+    for bound in (2.0, None):
+        seen.clear()
+        config = dataclasses.replace(SCRIPTED, max_flow_uncertainty=bound, max_nudges=2)
+        run_nudgeseg(
+            FakeRobot(n_blobs=2, seed=0),
+            _ZeroFlow(),
+            config=config,
+            segmenter=Recording(lambda n: lab(a)),
+        )
+        if bound is None:
+            assert all(v is None for v in seen)
+            continue
+        rho = _ring_rho(1, (240, 320))
+        assert len(seen) == 2
+        for v in seen:
+            assert v is not None
+            np.testing.assert_array_equal(v, rho <= bound)
+
+
+def test_the_segmenter_gets_the_pile_and_segments_grown_by_the_roi_margin() -> None:
+    a = _square(80, 120)
+    segmenter = _Scripted(lambda n: lab(a))
+    config = dataclasses.replace(SCRIPTED, max_nudges=2, roi_margin_px=10)
+    run_nudgeseg(FakeRobot(n_blobs=2, seed=0), _ZeroFlow(), config=config, segmenter=segmenter)
+    # The pile is the square 60:180 x 100:220 (hull of the rho ring), a lies inside it.
+    rows, cols = segmenter.rois[0]  # type: ignore[misc]
+    assert (rows.start, cols.start) == (50, 90)
+    assert abs(rows.stop - 190) <= 2 and abs(cols.stop - 230) <= 2
+    segmenter = _Scripted(lambda n: lab(a))
+    config = dataclasses.replace(config, roi_margin_px=None)
+    run_nudgeseg(FakeRobot(n_blobs=2, seed=0), _ZeroFlow(), config=config, segmenter=segmenter)
+    assert segmenter.rois == [None, None]
+
+
+def test_lost_flow_on_verification_sends_the_loop_back_to_nudging() -> None:
+    """A verification push whose flow fails over a solid part of the pile away from the
+    segments (a topple) tested nothing: the loop nudges again, unless switched off."""
+    a = _square(80, 120)
+
+    def rho(call: int, shape: tuple[int, int]) -> np.ndarray:
+        out = _ring_rho(call, shape)
+        if call == 4:  # active, first nudge, interactive, then the verification push
+            out[130:170, 170:210] = 9.0
+        return out
+
+    for resume in (True, False):
+        termination = dataclasses.replace(SCRIPTED.termination, resume_on_lost_flow=resume)
+        res = run_nudgeseg(
+            FakeRobot(n_blobs=2, seed=0),
+            _ScriptedFlow(_zero_flow, rho),
+            config=dataclasses.replace(SCRIPTED, termination=termination),
+            segmenter=_Scripted(lambda n: lab(a)),
+        )
+        kinds = [s.kind for s in res.steps]
+        assert res.termination == "verified"
+        if resume:
+            assert kinds == ["active", "interactive", "verification", "interactive", "verification"]
+        else:
+            assert kinds == ["active", "interactive", "verification"]
+
+
+def test_when_nothing_is_segmented_the_policy_pushes_into_the_pile_again() -> None:
+    res = run_nudgeseg(
+        FakeRobot(n_blobs=2, seed=0),
+        _ZeroFlow(),
+        config=dataclasses.replace(SCRIPTED, max_nudges=3),
+        segmenter=_Scripted(lambda n: np.zeros((240, 320), np.uint16)),
+        seed=4,
+    )
+    assert res.termination == "budget"
+    assert res.pile is not None
+    for s in res.steps[1:]:
+        assert s.reason == "no_segment_pile_retry" and s.label == 0
+        # From outside the pile's hull, towards its centroid.
+        u, v = np.rint(s.point_px).astype(int)
+        assert not res.pile.hull[v, u]
+        to_centre = res.pile.pile_centroid - s.point_px
+        assert s.direction_px @ to_centre / np.linalg.norm(to_centre) > 0.999
+
+
+def test_without_propagation_the_previous_masks_are_not_warped() -> None:
+    """Every nudge's flow moves everything 10 px right; the one segment seen in the first
+    nudge follows it only if the hypothesis is propagated."""
+
+    def shift(call: int, shape: tuple[int, int]) -> np.ndarray:
+        f = np.zeros((*shape, 2), np.float32)
+        if call > 1:
+            f[..., 0] = 10.0
+        return f
+
+    a = _square(80, 120)
+    moved = {}
+    for propagation in (True, False):
+        res = run_nudgeseg(
+            FakeRobot(n_blobs=2, seed=0),
+            _ScriptedFlow(shift, _ring_rho),
+            config=dataclasses.replace(SCRIPTED, max_nudges=2, propagation=propagation),
+            segmenter=_Scripted(lambda n: lab(a) if n == 1 else np.zeros((240, 320), np.uint16)),
+        )
+        h0, h1 = res.hypotheses
+        moved[propagation] = np.nonzero(h1)[1].mean() - np.nonzero(h0)[1].mean()
+    assert moved[True] == pytest.approx(10.0, abs=0.5)
+    assert moved[False] == pytest.approx(0.0, abs=0.5)
+
+
+def test_the_random_policy_drives_the_loop_reproducibly() -> None:
+    a, b = _square(80, 120), _square(130, 170)
+    config = dataclasses.replace(
+        SCRIPTED, policy=dataclasses.replace(SCRIPTED.policy, kind="random"), verification=False
+    )
+    points = []
+    for seed in (0, 0, 1):
+        res = run_nudgeseg(
+            FakeRobot(n_blobs=2, seed=0),
+            _ZeroFlow(),
+            config=config,
+            segmenter=_Scripted(lambda n: lab(a, b)),
+            seed=seed,
+        )
+        assert [s.reason for s in res.steps[1:]] == ["random"]
+        points.append(res.steps[1].point_px)
+    np.testing.assert_array_equal(points[0], points[1])
+    assert not np.allclose(points[0], points[2])
+
+
+def test_a_policy_passed_in_chooses_the_interactive_nudges() -> None:
+    from nudgeseg.perception.policy import NudgeDecision, Policy, PolicyView
+
+    views: list[PolicyView] = []
+
+    class Leftwards:
+        name = "leftwards"
+
+        def choose(self, view: PolicyView, rng: np.random.Generator) -> NudgeDecision:
+            views.append(view)
+            return NudgeDecision(
+                label=0,
+                kappa=float("nan"),
+                point_px=np.array([230.0, 120.0]),
+                direction_px=np.array([-1.0, 0.0]),
+                reason="leftwards",
+                distance_m=0.004,
+            )
+
+    assert isinstance(Leftwards(), Policy)
+    a = _square(80, 120)
+    res = run_nudgeseg(
+        FakeRobot(n_blobs=2, seed=0),
+        _ZeroFlow(),
+        config=dataclasses.replace(SCRIPTED, max_nudges=3, verification=False),
+        segmenter=_Scripted(lambda n: lab(a)),
+        policy=Leftwards(),
+    )
+    assert [s.reason for s in res.steps[1:]] == ["leftwards"]
+    assert res.steps[1].distance_m == 0.004
+    assert views[0].step == 1 and views[0].labels.shape == (240, 320)
+    assert views[0].pile is res.pile
+
+
+def test_the_default_segmenter_and_policy_satisfy_their_protocols() -> None:
+    from nudgeseg.perception.policy import POLICIES, Policy, make_policy
+
+    assert isinstance(DBSCANSegmenter(), MotionSegmenter)
+    for kind in POLICIES:
+        policy = make_policy(PolicyConfig(kind=kind))
+        assert isinstance(policy, Policy) and policy.name == kind

@@ -12,8 +12,6 @@ from nudgeseg.perception.policy import (
     boundary_point,
     choose_nudge,
     cluster_statistics,
-    unexplained_regions,
-    verification_nudge,
 )
 
 H, W = 120, 200
@@ -179,24 +177,6 @@ def test_boundary_point_of_a_square() -> None:
     np.testing.assert_allclose(p, [35.5, 49.5], atol=0.6)
 
 
-def test_verification_nudge_pushes_from_the_far_rim_towards_the_centre() -> None:
-    vv, uu = np.mgrid[0:H, 0:W]
-    mask = ((uu - 100) / 30.0) ** 2 + ((vv - 60) / 12.0) ** 2 <= 1.0
-    point, direction = verification_nudge(mask, offset_px=5.0)
-    centre = np.array([100.0, 60.0])
-    assert not mask[int(round(point[1])), int(round(point[0]))]
-    # The farthest hull vertex of a wide ellipse is an end of its major axis.
-    assert abs(point[0] - 100.0) == pytest.approx(35.0, abs=1.5)
-    assert abs(point[1] - 60.0) < 3.0
-    np.testing.assert_allclose(direction, (centre - point) / np.linalg.norm(centre - point))
-
-    avoid = np.zeros_like(mask)
-    avoid[:, 120:] = True
-    avoid &= ~mask
-    point, direction = verification_nudge(mask, offset_px=5.0, avoid=avoid)
-    assert point[0] < 100.0 and direction[0] > 0.9
-
-
 @pytest.mark.parametrize(
     ("flow_fn", "labels_fn", "name"),
     [
@@ -220,48 +200,3 @@ def test_bad_config_and_mask_raise() -> None:
         PolicyConfig(kind="greedy")  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="tau_kappa"):
         PolicyConfig(tau_kappa=0.5)
-    with pytest.raises(ValueError, match="mask"):
-        verification_nudge(np.zeros((H, W), bool))
-    with pytest.raises(ValueError, match="mask"):
-        verification_nudge(np.ones((H, W), np.uint8))  # type: ignore[arg-type]
-
-
-def test_verification_nudge_tries_another_side_after_a_miss() -> None:
-    mask = np.zeros((H, W), bool)
-    mask[40:80, 60:160] = True  # farthest hull vertices: the four corners
-    p0, d0 = verification_nudge(mask, offset_px=5.0)
-    p1, d1 = verification_nudge(mask, offset_px=5.0, not_from=d0[None, :])
-    # The second push comes from the other side, towards the same centre.
-    assert d0 @ d1 < -0.5
-    centre = np.array([109.5, 59.5])
-    for p, d in ((p0, d0), (p1, d1)):
-        to_c = centre - p
-        np.testing.assert_allclose(d, to_c / np.linalg.norm(to_c), atol=1e-9)
-    p2, d2 = verification_nudge(mask, offset_px=5.0, not_from=np.stack([d0, d1]))
-    assert max(d2 @ d0, d2 @ d1) < 0.9  # a third side
-
-
-def test_unexplained_regions_are_the_pile_minus_segments_by_size() -> None:
-    pile = np.zeros((H, W), bool)
-    pile[20:100, 20:180] = True
-    labels = np.zeros((H, W), np.uint16)
-    labels[20:100, 20:70] = 1  # explained
-    labels[20:100, 74:120] = 2  # a 4 px seam between 1 and 2: not a region
-    cfg = PolicyConfig(unexplained_gap_px=3, unexplained_open_px=9, unexplained_min_area_px=500)
-    regions = unexplained_regions(pile, labels, config=cfg)
-    assert len(regions) == 1
-    (rest,) = regions
-    assert not (rest & (labels > 0)).any()
-    # The rest of the pile right of segment 2, less the 3 px gap.
-    expect = np.zeros((H, W), bool)
-    expect[20:100, 123:180] = True
-    assert (rest ^ expect).sum() < 0.05 * expect.sum()
-    # Two regions come largest first; a small one is left out.
-    labels[55:60, 120:180] = 3
-    two = unexplained_regions(pile, labels, config=cfg)
-    assert len(two) == 2 and two[0].sum() >= two[1].sum()
-    assert (
-        unexplained_regions(pile, labels, config=PolicyConfig(unexplained_min_area_px=5000)) == []
-    )
-    with pytest.raises(ValueError, match="labels"):
-        unexplained_regions(pile, labels[:, :-1])

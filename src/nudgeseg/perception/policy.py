@@ -23,26 +23,32 @@ Two things the paper leaves open are fixed here and documented where they are de
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Literal
+from typing import Protocol, runtime_checkable
 
-import cv2
 import numpy as np
 from numpy.typing import NDArray
 from scipy import ndimage
 
 from nudgeseg.perception.checks import check_flow, check_labels, check_mask
+from nudgeseg.perception.pile import PileEstimate
 
 __all__ = [
     "NoSegmentError",
     "PolicyConfig",
     "ClusterStats",
     "NudgeDecision",
+    "PolicyView",
+    "Policy",
+    "EigenPolicy",
+    "RandomPolicy",
+    "POLICIES",
+    "make_policy",
     "cluster_statistics",
     "choose_nudge",
-    "verification_nudge",
     "boundary_point",
-    "unexplained_regions",
+    "retry_from_pile",
 ]
 
 #: Floor added to both eigenvalues of Σ before taking their ratio, px^2. A segment whose
@@ -53,6 +59,11 @@ __all__ = [
 KAPPA_EPS = 1e-6
 
 
+POLICIES: dict[str, Callable[[PolicyConfig], Policy]] = {}
+"""Policies by name (filled at the end of this module); each factory takes the
+:class:`PolicyConfig`. Register your own here to select it by ``PolicyConfig.kind``."""
+
+
 class NoSegmentError(ValueError):
     """The hypothesis holds no segment the policy could nudge."""
 
@@ -61,36 +72,22 @@ class NoSegmentError(ValueError):
 class PolicyConfig:
     """Knobs of the nudging policy (Sec. II-B-1)."""
 
-    kind: Literal["eigen", "random"] = "eigen"  # "eigen": the paper; "random": ablation
+    kind: str = "eigen"  # key of POLICIES the loop builds: "eigen" (the paper), "random"
     tau_kappa: float = 1.5  # τ, condition-number threshold below which κ_* is noise
     distance_m: float = 0.005  # push length of a nudge after first contact, metres
     boundary_offset_px: float = 6.0  # how far outside the segment the tool starts, pixels
     min_area_px: int = 50  # segments smaller than this are not nudged, pixels
     min_flow_px: int = 20  # segments with fewer valid flow vectors get no statistics
-    # Verification of the unexplained pile (see unexplained_regions): parts of the pile
-    # that no segment covers are nudged like segments; False verifies segments only.
-    explore_unexplained: bool = True
-    unexplained_gap_px: int = 6  # segments are grown this much before they are removed, px
-    unexplained_open_px: int = 15  # opening diameter that removes slivers between them, px
-    unexplained_min_area_px: int = 1500  # smallest unexplained region worth a nudge, px
-    # A verification push that touched nothing tested nothing: it is tried again from
-    # another side, up to this many pushes per region (1 = no retry).
-    unexplained_attempts: int = 2
 
     def __post_init__(self) -> None:
-        if self.kind not in ("eigen", "random"):
-            raise ValueError(f"kind must be 'eigen' or 'random', got {self.kind!r}")
+        if self.kind not in POLICIES:
+            raise ValueError(f"kind must be one of {sorted(POLICIES)}, got {self.kind!r}")
         if not np.isfinite(self.tau_kappa) or self.tau_kappa < 1.0:
             raise ValueError(f"tau_kappa must be >= 1 (κ >= 1 always), got {self.tau_kappa}")
         if not self.distance_m > 0:
             raise ValueError(f"distance_m must be positive, got {self.distance_m}")
         if self.boundary_offset_px < 0:
             raise ValueError(f"boundary_offset_px must be >= 0, got {self.boundary_offset_px}")
-        if self.unexplained_attempts < 1:
-            raise ValueError(f"unexplained_attempts must be >= 1, got {self.unexplained_attempts}")
-        for name in ("unexplained_gap_px", "unexplained_open_px", "unexplained_min_area_px"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.min_flow_px < 3:
             raise ValueError(
                 f"min_flow_px must be >= 3 for a 2x2 covariance, got {self.min_flow_px}"
@@ -122,6 +119,7 @@ class NudgeDecision:
     point_px: NDArray[np.float64]  # (2,) (u, v) where the tool starts, pixels
     direction_px: NDArray[np.float64]  # (2,) unit push direction in the image, (du, dv)
     reason: str  # which rule picked it, e.g. "second_largest_kappa"
+    distance_m: float = PolicyConfig.distance_m  # push length after first contact, metres
 
 
 def cluster_statistics(
@@ -248,7 +246,7 @@ def choose_nudge(
     flow: NDArray[np.floating],
     labels: NDArray[np.integer],
     *,
-    config: PolicyConfig = PolicyConfig(),
+    config: PolicyConfig | None = None,
     rng: int | np.random.Generator | None = None,
     valid: NDArray[np.bool_] | None = None,
 ) -> NudgeDecision:
@@ -278,7 +276,19 @@ def choose_nudge(
     """
     labels = check_labels("labels", labels)
     flow = check_flow("flow", flow, shape=labels.shape)
-    gen = np.random.default_rng(rng)
+    config = config if config is not None else PolicyConfig()
+    if config.kind not in _DECIDERS:
+        raise ValueError(f"choose_nudge knows {sorted(_DECIDERS)}, not kind {config.kind!r}")
+    return _DECIDERS[config.kind](flow, labels, valid, config, np.random.default_rng(rng))
+
+
+def _nudgeable(
+    flow: NDArray[np.floating],
+    labels: NDArray[np.uint16],
+    valid: NDArray[np.bool_] | None,
+    config: PolicyConfig,
+) -> list[ClusterStats]:
+    """Statistics of the segments a policy may nudge; :class:`NoSegmentError` if none."""
     stats = [
         s
         for s in cluster_statistics(flow, labels, valid=valid, min_flow_px=config.min_flow_px)
@@ -289,28 +299,17 @@ def choose_nudge(
             f"labels has no segment of at least {config.min_area_px} px with "
             f"{config.min_flow_px} valid flow vectors to nudge"
         )
-    union = labels > 0
-    vs, us = np.nonzero(union)
-    pile_centre = np.array([us.mean(), vs.mean()])
+    return stats
 
-    if config.kind == "random":
-        # Ablation: a uniformly random segment pushed in a uniformly random direction.
-        s = stats[int(gen.integers(len(stats)))]
-        angle = float(gen.uniform(0.0, 2.0 * np.pi))
-        direction = np.array([np.cos(angle), np.sin(angle)])
-        reason = "random"
-    else:
-        order = sorted(stats, key=lambda st: st.kappa, reverse=True)
-        if len(order) == 1:
-            s, reason = order[0], "single_cluster"
-        elif order[1].kappa > config.tau_kappa:
-            # κ_*: the best-conditioned segment already gave a clean motion cue, so the
-            # runner-up is the one whose next push is most informative (Sec. II-B-1).
-            s, reason = order[1], "second_largest_kappa"
-        else:
-            s, reason = order[0], "largest_kappa_fallback"
-        direction = _into_pile_sign(s.v_min, s.centroid, pile_centre)
 
+def _decision(
+    s: ClusterStats,
+    direction: NDArray[np.float64],
+    labels: NDArray[np.uint16],
+    reason: str,
+    config: PolicyConfig,
+) -> NudgeDecision:
+    """Push segment ``s`` along ``direction`` from just outside its far rim."""
     mask = labels == s.label
     point = boundary_point(mask, s.centroid, direction, offset_px=config.boundary_offset_px)
     return NudgeDecision(
@@ -319,126 +318,146 @@ def choose_nudge(
         point_px=point,
         direction_px=direction / np.linalg.norm(direction),
         reason=reason,
+        distance_m=config.distance_m,
     )
 
 
-def verification_nudge(
-    mask: NDArray[np.bool_],
-    *,
-    offset_px: float = PolicyConfig.boundary_offset_px,
-    avoid: NDArray[np.bool_] | None = None,
-    not_from: NDArray[np.float64] | None = None,
-    towards: NDArray[np.float64] | None = None,
+def _eigen(
+    flow: NDArray[np.floating],
+    labels: NDArray[np.uint16],
+    valid: NDArray[np.bool_] | None,
+    config: PolicyConfig,
+    gen: np.random.Generator,
+) -> NudgeDecision:
+    """The paper's policy (Sec. II-B-1): second largest κ along v_min, else largest κ."""
+    stats = _nudgeable(flow, labels, valid, config)
+    vs, us = np.nonzero(labels > 0)
+    pile_centre = np.array([us.mean(), vs.mean()])
+    order = sorted(stats, key=lambda st: st.kappa, reverse=True)
+    if len(order) == 1:
+        s, reason = order[0], "single_cluster"
+    elif order[1].kappa > config.tau_kappa:
+        # κ_*: the best-conditioned segment already gave a clean motion cue, so the
+        # runner-up is the one whose next push is most informative (Sec. II-B-1).
+        s, reason = order[1], "second_largest_kappa"
+    else:
+        s, reason = order[0], "largest_kappa_fallback"
+    direction = _into_pile_sign(s.v_min, s.centroid, pile_centre)
+    return _decision(s, direction, labels, reason, config)
+
+
+def _random(
+    flow: NDArray[np.floating],
+    labels: NDArray[np.uint16],
+    valid: NDArray[np.bool_] | None,
+    config: PolicyConfig,
+    gen: np.random.Generator,
+) -> NudgeDecision:
+    """Ablation: a uniformly random segment pushed in a uniformly random direction."""
+    stats = _nudgeable(flow, labels, valid, config)
+    s = stats[int(gen.integers(len(stats)))]
+    angle = float(gen.uniform(0.0, 2.0 * np.pi))
+    return _decision(s, np.array([np.cos(angle), np.sin(angle)]), labels, "random", config)
+
+
+_Decider = Callable[
+    [
+        NDArray[np.floating],
+        NDArray[np.uint16],
+        NDArray[np.bool_] | None,
+        PolicyConfig,
+        np.random.Generator,
+    ],
+    NudgeDecision,
+]
+_DECIDERS: dict[str, _Decider] = {"eigen": _eigen, "random": _random}
+
+
+def retry_from_pile(
+    pile: PileEstimate, rng: np.random.Generator, *, offset_px: float
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """A push of one segment towards its geometric centre (Sec. II-C).
+    """A push into the pile from a random vertex of its hull, for when nothing is segmented.
 
-    The start point is chosen like ``N_1`` in Eq. (1): the vertex of the segment's convex
-    hull farthest from its centroid, stepped ``offset_px`` outwards. A push from the
-    farthest rim through the centre crosses the whole segment, so if the segment is two
-    objects the tool meets one first and the two move differently. Hull vertices whose
-    start point would fall on ``avoid`` (the other segments) are passed over when any
-    other vertex is free, since the tool cannot be put down on another object.
-
-    Parameters
-    ----------
-    mask : (H, W) bool segment.
-    offset_px : distance outside the hull vertex where the tool starts, pixels.
-    avoid : optional (H, W) bool pixels the start point should not lie on.
-    not_from : optional (M, 2) unit push directions already tried (that touched
-        nothing); the push then comes from the side least aligned with any of them
-        (the opposite side after one miss).
-    towards : optional (2,) (u, v) point to push towards instead of the centroid (the
-        start is then the hull vertex farthest from it).
-
-    Returns
-    -------
-    point_px : (2,) (u, v) start of the push, pixels.
-    direction_px : (2,) unit (du, dv) from the start point towards the centroid.
-
-    Raises
-    ------
-    ValueError
-        If ``mask`` is not a non-empty (H, W) bool array.
+    Used when a nudge moved nothing the clustering could see (the tool missed, or the
+    objects did not budge), so the policy has no segment to work on. The paper does not
+    say what happens then; pushing into the pile again from elsewhere is our choice.
     """
-    mask = check_mask("mask", mask)
-    if avoid is not None:
-        avoid = check_mask("avoid", avoid, shape=mask.shape)
-    if not mask.any():
-        raise ValueError("mask must contain at least one True pixel")
-    h, w = mask.shape
-    vs, us = np.nonzero(mask)
-    centre = np.array([us.mean(), vs.mean()])
-    if towards is not None:
-        centre = np.asarray(towards, dtype=np.float64).reshape(2)
-    pts = np.stack([us, vs], axis=1).astype(np.int32)
-    hull = cv2.convexHull(pts).reshape(-1, 2).astype(np.float64)
-    radial = hull - centre
-    dist = np.linalg.norm(radial, axis=1)
-    if dist.max() < 1e-9:
-        # A one-pixel segment has no rim; push it from the left.
-        return np.clip(centre - [offset_px, 0.0], 0, [w - 1, h - 1]), np.array([1.0, 0.0])
-    unit = radial / np.maximum(dist, 1e-9)[:, None]
-    starts = np.clip(hull + offset_px * unit, [0.0, 0.0], [w - 1.0, h - 1.0])
-    order = [int(i) for i in np.argsort(-dist, kind="stable")]
-    if avoid is not None:
-        free = ~avoid[np.rint(starts[:, 1]).astype(int), np.rint(starts[:, 0]).astype(int)]
-        order = [i for i in order if free[i]] or order
-    if not_from is not None:
-        # Another side than the pushes tried already: the vertex whose push direction
-        # (-unit) is least aligned with any of them, the farthest among equals.
-        away = np.asarray(not_from, dtype=np.float64).reshape(-1, 2)
-        alignment = np.max(-unit[order] @ away.T, axis=1)
-        order = [order[int(np.argmin(alignment))]]
-    point = starts[order[0]]
-    direction = centre - point
-    return point, direction / np.linalg.norm(direction)
+    poly = pile.hull_polygon
+    vertex = poly[int(rng.integers(len(poly)))]
+    d = pile.pile_centroid - vertex
+    norm = float(np.linalg.norm(d))
+    d = pile.first_direction if norm < 1e-6 else d / norm
+    return vertex - offset_px * d, d
 
 
-def unexplained_regions(
-    pile: NDArray[np.bool_],
-    labels: NDArray[np.integer],
-    *,
-    config: PolicyConfig = PolicyConfig(),
-) -> list[NDArray[np.bool_]]:
-    """Parts of the pile that no segment explains, largest first.
+# ------------------------------------------------------------------ pluggable policies
 
-    The active step's pile ``C({O})`` (Sec. II-A) is the first hypothesis of where the
-    objects are; every segment explains a part of it. An object that no nudge has moved
-    yet lies in the rest, which verification (Sec. II-C) treats like one more segment:
-    if nudging it reveals a new motion, the hypothesis was incomplete. The rest is the
-    pile minus the segments grown by ``unexplained_gap_px`` (their rims and the seams
-    between them are not unexplained objects), opened with a disk of
-    ``unexplained_open_px`` so that slivers between segments go, and cut into connected
-    regions of at least ``unexplained_min_area_px``.
 
-    Parameters
-    ----------
-    pile : (H, W) bool pile hypothesis in the frame of ``labels``.
-    labels : (H, W) uint16 hypothesis, 0 = background.
-    config : the unexplained_* fields.
+@dataclass(frozen=True)
+class PolicyView:
+    """What a policy sees before an interactive nudge, all in the latest frame's pixels."""
 
-    Returns
-    -------
-    List of (H, W) bool masks, by decreasing area.
-    """
-    pile = check_mask("pile", pile)
-    labels = check_labels("labels", labels, shape=pile.shape)
-    seg = np.asarray((labels > 0).view(np.uint8))
-    if config.unexplained_gap_px > 0:
-        d = 2 * config.unexplained_gap_px + 1
-        seg = np.asarray(cv2.dilate(seg, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (d, d))))
-    rest = np.asarray((pile & (seg == 0)).view(np.uint8))
-    if config.unexplained_open_px > 1:
-        d = config.unexplained_open_px
-        rest = np.asarray(
-            cv2.morphologyEx(
-                rest, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (d, d))
+    labels: NDArray[np.uint16]  # (H, W) hypothesis H_i, 0 = background
+    flow: NDArray[np.float32]  # (H, W, 2) the last nudge's object motion on this grid, px
+    flow_valid: NDArray[np.bool_]  # (H, W) where a flow vector arrived
+    pile: PileEstimate  # the active step's pile (Sec. II-A), in the view nudged from
+    step: int  # index the nudge will have (1 for the first interactive nudge)
+
+
+@runtime_checkable
+class Policy(Protocol):
+    """Anything that picks the next interactive nudge (Sec. II-B-1)."""
+
+    name: str
+
+    def choose(self, view: PolicyView, rng: np.random.Generator) -> NudgeDecision:
+        """The next nudge; it must not raise for a hypothesis without segments."""
+        ...
+
+
+class _ConfiguredPolicy:
+    """A policy of this module: a decider, plus the pile retry when nothing is segmented."""
+
+    name = ""
+
+    def __init__(self, config: PolicyConfig | None = None) -> None:
+        self.config = config if config is not None else PolicyConfig()
+
+    def choose(self, view: PolicyView, rng: np.random.Generator) -> NudgeDecision:
+        """:func:`choose_nudge` with this policy's rule; :func:`retry_from_pile` if no
+        segment can be nudged (label 0, reason ``"no_segment_pile_retry"``)."""
+        try:
+            return _DECIDERS[self.name](view.flow, view.labels, view.flow_valid, self.config, rng)
+        except NoSegmentError:
+            point, direction = retry_from_pile(
+                view.pile, rng, offset_px=self.config.boundary_offset_px
             )
-        )
-    n, comp, stats, _ = cv2.connectedComponentsWithStats(np.ascontiguousarray(rest), connectivity=8)
-    order = np.argsort(-stats[1:, cv2.CC_STAT_AREA], kind="stable") + 1
-    return [
-        comp == i
-        for i in order
-        if stats[i, cv2.CC_STAT_AREA] >= max(config.unexplained_min_area_px, 1)
-    ]
+            return NudgeDecision(
+                label=0,
+                kappa=float("nan"),
+                point_px=point,
+                direction_px=direction,
+                reason="no_segment_pile_retry",
+                distance_m=self.config.distance_m,
+            )
+
+
+class EigenPolicy(_ConfiguredPolicy):
+    """The paper's policy (Sec. II-B-1, Eq. (5)): second largest κ, along v_min."""
+
+    name = "eigen"
+
+
+class RandomPolicy(_ConfiguredPolicy):
+    """Ablation: a random segment in a random direction."""
+
+    name = "random"
+
+
+POLICIES.update(eigen=EigenPolicy, random=RandomPolicy)
+
+
+def make_policy(config: PolicyConfig | None = None) -> Policy:
+    """The registered policy ``config.kind``, built with ``config``."""
+    config = config if config is not None else PolicyConfig()
+    return POLICIES[config.kind](config)

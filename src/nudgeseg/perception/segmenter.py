@@ -1,0 +1,127 @@
+"""Motion segmentation as a replaceable part of the loop (Sec. II-B).
+
+:class:`MotionSegmenter` is what the loop asks "what did this nudge move?": two frames
+and their flow in, a :class:`~nudgeseg.perception.cluster.MotionSegmentation` out. The
+default, :class:`DBSCANSegmenter`, is the paper's DBSCAN on Eqs. (2)-(4) with our
+additions (camera-motion compensation, halo removal, affine splitting, edge
+refinement; each a switch of :class:`~nudgeseg.perception.cluster.ClusterConfig`),
+run on the region of the frame where something can have moved.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+from numpy.typing import NDArray
+
+from nudgeseg.perception.cluster import (
+    ClusterConfig,
+    MotionSegmentation,
+    compensate_camera_motion,
+    segment_motion,
+)
+
+__all__ = ["MotionSegmenter", "DBSCANSegmenter", "Box"]
+
+Box = tuple[slice, slice]
+"""A (rows, cols) crop of the frame."""
+
+
+@runtime_checkable
+class MotionSegmenter(Protocol):
+    """Anything that segments what moved between two frames."""
+
+    name: str
+
+    def segment(
+        self,
+        before: NDArray[np.uint8],
+        after: NDArray[np.uint8],
+        flow: NDArray[np.float32],
+        *,
+        valid: NDArray[np.bool_] | None = None,
+        roi: Box | None = None,
+    ) -> MotionSegmentation:
+        """Motion clusters of ``before`` -> ``after``, in the ``before`` frame's pixels.
+
+        Parameters
+        ----------
+        before, after : (H, W) uint8 frames i and j.
+        flow : (H, W, 2) float32 flow i -> j, pixels.
+        valid : optional (H, W) bool; pixels outside it must not be clustered.
+        roi : optional crop outside which nothing moved; a segmenter may ignore it.
+
+        Returns
+        -------
+        :class:`MotionSegmentation` of the whole (H, W) frame.
+        """
+        ...
+
+
+class DBSCANSegmenter:
+    """The paper's flow clustering (:func:`~nudgeseg.perception.cluster.segment_motion`).
+
+    With a ``roi`` it clusters only the crop: a nudge moves the objects of the pile and
+    nothing else, and clustering the rest of the table only costs time (it is 3/4 of the
+    frame). The table-plane homography is fitted on the whole frame, where the table
+    dominates (in the crop the objects could outvote it), and handed to the crop.
+    """
+
+    name = "dbscan"
+
+    def __init__(self, config: ClusterConfig | None = None) -> None:
+        self.config = config if config is not None else ClusterConfig()
+
+    def segment(
+        self,
+        before: NDArray[np.uint8],
+        after: NDArray[np.uint8],
+        flow: NDArray[np.float32],
+        *,
+        valid: NDArray[np.bool_] | None = None,
+        roi: Box | None = None,
+    ) -> MotionSegmentation:
+        """See :meth:`MotionSegmenter.segment`."""
+        cc = self.config
+        if roi is None:
+            return segment_motion(before, after, flow, valid=valid, config=cc)
+        shift = np.eye(3)
+        shift[:2, 2] = (roi[1].start, roi[0].start)
+        crop_homography = None
+        if cc.compensate_camera:
+            _, full = compensate_camera_motion(
+                flow,
+                valid=valid,
+                step=cc.homography_step,
+                ransac_threshold_px=cc.ransac_threshold_px,
+                min_inlier_fraction=cc.min_inlier_fraction,
+                identity_tol_px=cc.identity_tol_px,
+            )
+            # The crop's homography: T^-1 H T, T the crop's offset.
+            crop_homography = np.linalg.inv(shift) @ full @ shift
+        crop = segment_motion(
+            before[roi],
+            after[roi],
+            flow[roi],
+            valid=None if valid is None else valid[roi],
+            homography=crop_homography,
+            config=cc,
+        )
+        return _uncrop(crop, roi, before.shape, shift)
+
+
+def _uncrop(
+    crop: MotionSegmentation, roi: Box, shape: tuple[int, ...], shift: NDArray[np.float64]
+) -> MotionSegmentation:
+    """A crop's segmentation in the whole frame; nothing moved outside the crop."""
+    h, w = shape[:2]
+    labels = np.zeros((h, w), np.uint16)
+    labels[roi] = crop.labels
+    moving = np.zeros((h, w), bool)
+    moving[roi] = crop.moving
+    residual = np.zeros((h, w, 2), np.float32)
+    residual[roi] = crop.residual_flow
+    # The crop's homography in full-frame pixels: T H T^-1.
+    homography = shift @ crop.homography @ np.linalg.inv(shift)
+    return MotionSegmentation(labels, moving, residual, homography)

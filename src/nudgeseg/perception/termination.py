@@ -1,0 +1,305 @@
+"""Verification and termination (Sec. II-C).
+
+The paper: "If the mean IoU between H_i and H_{i+n} have not changed more than a
+threshold, we invoke the verification step. In this step, we nudge each segment
+independently in a direction towards its geometric center to 'see' if the object splits
+further. This is performed once nudge for every cluster and if any segment splits into
+more than one, we go back to [interactive segmentation] for those clusters, if not, we
+terminate."
+
+This module holds everything of that section, for the loop
+(:mod:`nudgeseg.perception.loop`) to call:
+
+- :class:`ConvergenceWindow`: the test "``H_{i+n}`` agrees with ``H_i``" (as printed);
+- :func:`verification_nudge`: a push of one segment towards its geometric centre (as
+  printed; where the tool starts is our choice, see the function);
+- :func:`unexplained_regions` (addition, ``explore_unexplained``): the parts of the
+  pile that no segment explains, verified like segments before them;
+- :func:`verification_incomplete`: what counts as "the segment split". As printed: the
+  verified segment got more than one descendant. Additions: a push that revealed an
+  object no segment held (``resume_on_new_segment``) or lost its flow over an object's
+  worth of the pile (``resume_on_lost_flow``, see :func:`lost_area`) also sends the
+  loop back to nudging.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from nudgeseg.perception.checks import check_labels, check_mask
+from nudgeseg.perception.masks import SegmentEvent, mean_iou, warp_labels
+
+__all__ = [
+    "TerminationConfig",
+    "ConvergenceWindow",
+    "verification_nudge",
+    "unexplained_regions",
+    "lost_area",
+    "verification_incomplete",
+    "near_segments",
+]
+
+
+@dataclass(frozen=True)
+class TerminationConfig:
+    """Knobs of verification and termination (Sec. II-C)."""
+
+    n_compare: int = 2  # n of Sec. II-C: H_{i+n} is compared with H_i
+    # Convergence when 1 - meanIoU(H_i warped to i+n, H_{i+n}) <= tau_converge. Masks
+    # that follow rock rims pixel by pixel differ by ~0.2 between nudges even when no
+    # segment changed, so a tighter bound is rarely met and verification (which explores
+    # what no segment explains) would never run within the nudge budget.
+    tau_converge: float = 0.3
+    # Addition (not in the paper): the parts of the pile that no segment covers are
+    # verified like segments, first (see unexplained_regions); False verifies segments
+    # only, as printed.
+    explore_unexplained: bool = True
+    unexplained_gap_px: int = 6  # segments are grown this much before they are removed, px
+    unexplained_open_radius_px: int = 7  # opening that removes slivers between them, px
+    unexplained_min_area_px: int = 1500  # smallest unexplained region worth a nudge, px
+    # A verification push that touched nothing tested nothing: it is tried again from
+    # another side, up to this many pushes per region (1 = no retry).
+    unexplained_attempts: int = 2
+    # Addition: a verification push that revealed an object no segment held (a
+    # "created" segment) sends the loop back to nudging, like a split.
+    resume_on_new_segment: bool = True
+    # Addition: so does a push that lost its flow over an object's worth of the pile
+    # away from the segments (a topple; see lost_area): the hypothesis is untested.
+    resume_on_lost_flow: bool = True
+    # Occlusion at a moving object's rim also fails the flow's round trip, in a band
+    # about as wide as the motion next to the object's segment. Lost flow counts only
+    # this far from the segments and as a solid area (an opening of half this radius).
+    lost_margin_px: int = 10
+
+    def __post_init__(self) -> None:
+        if self.n_compare < 1:
+            raise ValueError(f"n_compare must be >= 1, got {self.n_compare}")
+        if not 0.0 <= self.tau_converge < 1.0:
+            raise ValueError(f"tau_converge must be in [0, 1), got {self.tau_converge}")
+        if self.unexplained_attempts < 1:
+            raise ValueError(f"unexplained_attempts must be >= 1, got {self.unexplained_attempts}")
+        for name in (
+            "unexplained_gap_px",
+            "unexplained_open_radius_px",
+            "unexplained_min_area_px",
+            "lost_margin_px",
+        ):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+
+
+class ConvergenceWindow:
+    """The last ``n + 1`` hypotheses, each carried along to the latest frame.
+
+    :meth:`push` adds ``H_{i+n}`` and returns ``1 - meanIoU(H_i, H_{i+n})`` (NaN until
+    ``n + 1`` hypotheses are in), ``H_i`` warped forward by every nudge since, so that
+    both live in the same pixel grid.
+    """
+
+    def __init__(self, n: int) -> None:
+        if n < 1:
+            raise ValueError(f"n must be >= 1, got {n}")
+        self.n = n
+        self.hypotheses: list[NDArray[np.uint16]] = []
+
+    def carry(self, flow: NDArray[np.float32], *, close_radius_px: int = 1) -> None:
+        """Warp every hypothesis of the window by a nudge's flow (before -> after)."""
+        self.hypotheses = [
+            warp_labels(h, flow, close_radius_px=close_radius_px) for h in self.hypotheses
+        ]
+
+    def push(self, labels: NDArray[np.uint16]) -> float:
+        """Add the newest hypothesis; the change against the one ``n`` steps back."""
+        self.hypotheses = [*self.hypotheses, labels][-(self.n + 1) :]
+        if len(self.hypotheses) < self.n + 1:
+            return float("nan")
+        return 1.0 - mean_iou(self.hypotheses[0], labels)
+
+    def restart(self, labels: NDArray[np.uint16]) -> None:
+        """Start over from ``labels`` (after a split sent the loop back to nudging)."""
+        self.hypotheses = [labels]
+
+
+def _disk(radius: int) -> NDArray[np.uint8]:
+    d = 2 * radius + 1
+    return np.asarray(cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (d, d)), np.uint8)
+
+
+def near_segments(*label_images: NDArray[np.uint16], margin_px: int) -> NDArray[np.bool_]:
+    """Pixels within ``margin_px`` of a segment of any of ``label_images``, (H, W) bool."""
+    shape = label_images[0].shape
+    union = np.zeros(shape, np.uint8)
+    for lab in label_images:
+        union |= (lab > 0).view(np.uint8)
+    out = np.zeros(shape, bool)
+    rows = np.flatnonzero(union.any(axis=1))
+    if rows.size == 0:
+        return out
+    cols = np.flatnonzero(union.any(axis=0))
+    box = (
+        slice(max(int(rows[0]) - margin_px, 0), int(rows[-1]) + margin_px + 1),
+        slice(max(int(cols[0]) - margin_px, 0), int(cols[-1]) + margin_px + 1),
+    )
+    out[box] = cv2.dilate(union[box], _disk(margin_px)) > 0
+    return out
+
+
+def lost_area(lost: NDArray[np.bool_], *label_images: NDArray[np.uint16], margin_px: int) -> int:
+    """Area of the solid parts of ``lost`` farther than ``margin_px`` from the segments.
+
+    ``lost`` is where a nudge's flow failed its round trip inside the pile. Near a
+    moving segment that is occlusion at its rim; away from every segment, a solid lost
+    area means something moved that the flow could not follow (a topple).
+    """
+    rest = (lost & ~near_segments(*label_images, margin_px=margin_px)).view(np.uint8)
+    if not rest.any():
+        return 0
+    opened = cv2.morphologyEx(rest, cv2.MORPH_OPEN, _disk(margin_px // 2))
+    return int(np.count_nonzero(opened))
+
+
+def verification_incomplete(
+    events: Sequence[SegmentEvent],
+    lost_px: int,
+    *,
+    min_area_px: int,
+    config: TerminationConfig = TerminationConfig(),
+) -> bool:
+    """Whether a verification push showed the hypothesis incomplete, beyond a split of
+    the verified segment itself (which the loop tests from its descendants).
+
+    True if the push split some other segment (the pushed one moved its neighbour and
+    part of that stayed), or, with ``resume_on_new_segment``, revealed an object no
+    segment held, or, with ``resume_on_lost_flow``, lost its flow over at least
+    ``min_area_px`` (an object's worth) of solid area away from the segments: a topple
+    gives flow that fails its round trip, so nothing is clustered and no segment is
+    created or split; the hypothesis is then untested, not confirmed.
+    """
+    if any(e.action == "split" for e in events):
+        return True
+    if config.resume_on_new_segment and any(e.action == "created" for e in events):
+        return True
+    return config.resume_on_lost_flow and lost_px >= min_area_px
+
+
+def verification_nudge(
+    mask: NDArray[np.bool_],
+    *,
+    offset_px: float,
+    avoid: NDArray[np.bool_] | None = None,
+    not_from: NDArray[np.float64] | None = None,
+    towards: NDArray[np.float64] | None = None,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """A push of one segment towards its geometric centre (Sec. II-C).
+
+    The start point is chosen like ``N_1`` in Eq. (1): the vertex of the segment's convex
+    hull farthest from its centroid, stepped ``offset_px`` outwards. A push from the
+    farthest rim through the centre crosses the whole segment, so if the segment is two
+    objects the tool meets one first and the two move differently. Hull vertices whose
+    start point would fall on ``avoid`` (the other segments) are passed over when any
+    other vertex is free, since the tool cannot be put down on another object.
+
+    Parameters
+    ----------
+    mask : (H, W) bool segment.
+    offset_px : distance outside the hull vertex where the tool starts, pixels.
+    avoid : optional (H, W) bool pixels the start point should not lie on.
+    not_from : optional (M, 2) unit push directions already tried (that touched
+        nothing); the push then comes from the side least aligned with any of them
+        (the opposite side after one miss).
+    towards : optional (2,) (u, v) point to push towards instead of the centroid (the
+        start is then the hull vertex farthest from it).
+
+    Returns
+    -------
+    point_px : (2,) (u, v) start of the push, pixels.
+    direction_px : (2,) unit (du, dv) from the start point towards the centroid.
+
+    Raises
+    ------
+    ValueError
+        If ``mask`` is not a non-empty (H, W) bool array.
+    """
+    mask = check_mask("mask", mask)
+    if avoid is not None:
+        avoid = check_mask("avoid", avoid, shape=mask.shape)
+    if not mask.any():
+        raise ValueError("mask must contain at least one True pixel")
+    h, w = mask.shape
+    vs, us = np.nonzero(mask)
+    centre = np.array([us.mean(), vs.mean()])
+    if towards is not None:
+        centre = np.asarray(towards, dtype=np.float64).reshape(2)
+    pts = np.stack([us, vs], axis=1).astype(np.int32)
+    hull = cv2.convexHull(pts).reshape(-1, 2).astype(np.float64)
+    radial = hull - centre
+    dist = np.linalg.norm(radial, axis=1)
+    if dist.max() < 1e-9:
+        # A one-pixel segment has no rim; push it from the left.
+        return np.clip(centre - [offset_px, 0.0], 0, [w - 1, h - 1]), np.array([1.0, 0.0])
+    unit = radial / np.maximum(dist, 1e-9)[:, None]
+    starts = np.clip(hull + offset_px * unit, [0.0, 0.0], [w - 1.0, h - 1.0])
+    order = [int(i) for i in np.argsort(-dist, kind="stable")]
+    if avoid is not None:
+        free = ~avoid[np.rint(starts[:, 1]).astype(int), np.rint(starts[:, 0]).astype(int)]
+        order = [i for i in order if free[i]] or order
+    if not_from is not None:
+        # Another side than the pushes tried already: the vertex whose push direction
+        # (-unit) is least aligned with any of them, the farthest among equals.
+        away = np.asarray(not_from, dtype=np.float64).reshape(-1, 2)
+        alignment = np.max(-unit[order] @ away.T, axis=1)
+        order = [order[int(np.argmin(alignment))]]
+    point = starts[order[0]]
+    direction = centre - point
+    return point, direction / np.linalg.norm(direction)
+
+
+def unexplained_regions(
+    pile: NDArray[np.bool_],
+    labels: NDArray[np.integer],
+    *,
+    config: TerminationConfig = TerminationConfig(),
+) -> list[NDArray[np.bool_]]:
+    """Parts of the pile that no segment explains, largest first (addition).
+
+    The active step's pile ``C({O})`` (Sec. II-A) is the first hypothesis of where the
+    objects are; every segment explains a part of it. An object that no nudge has moved
+    yet lies in the rest, which verification (Sec. II-C) treats like one more segment:
+    if nudging it reveals a new motion, the hypothesis was incomplete. The rest is the
+    pile minus the segments grown by ``unexplained_gap_px`` (their rims and the seams
+    between them are not unexplained objects), opened with a disk of
+    ``unexplained_open_radius_px`` so that slivers between segments go, and cut into
+    connected regions of at least ``unexplained_min_area_px``.
+
+    Parameters
+    ----------
+    pile : (H, W) bool pile hypothesis in the frame of ``labels``.
+    labels : (H, W) uint16 hypothesis, 0 = background.
+    config : the unexplained_* fields.
+
+    Returns
+    -------
+    List of (H, W) bool masks, by decreasing area.
+    """
+    pile = check_mask("pile", pile)
+    labels = check_labels("labels", labels, shape=pile.shape)
+    seg = np.asarray((labels > 0).view(np.uint8))
+    if config.unexplained_gap_px > 0:
+        seg = np.asarray(cv2.dilate(seg, _disk(config.unexplained_gap_px)))
+    rest = np.asarray((pile & (seg == 0)).view(np.uint8))
+    if config.unexplained_open_radius_px > 0:
+        rest = np.asarray(
+            cv2.morphologyEx(rest, cv2.MORPH_OPEN, _disk(config.unexplained_open_radius_px))
+        )
+    n, comp, stats, _ = cv2.connectedComponentsWithStats(np.ascontiguousarray(rest), connectivity=8)
+    order = np.argsort(-stats[1:, cv2.CC_STAT_AREA], kind="stable") + 1
+    return [
+        comp == i
+        for i in order
+        if stats[i, cv2.CC_STAT_AREA] >= max(config.unexplained_min_area_px, 1)
+    ]
