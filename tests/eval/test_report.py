@@ -111,6 +111,30 @@ def test_report_of_constructed_results(tmp_path: Path) -> None:
         write_report(tmp_path / "plots")
 
 
+def test_paper_method_stands_beside_nudgeseg(tmp_path: Path) -> None:
+    rf = ResultsFile(tmp_path / RESULTS_NAME)
+    rf.append(
+        [
+            _row("rocks", 0, "nudgeseg", 0.6),
+            _row("rocks", 0, "paper", 0.4, nudges=9),
+            _row("rocks", 0, "single-large-nudge", 0.2, nudges=1),
+        ]
+    )
+    md = write_report(tmp_path).markdown.read_text()
+    table_i = md.split("### Table I:")[1].split("###")[0]
+    assert "| N_avg NudgeSeg (ours) | N_avg paper method (ours) | N_avg (paper) |" in table_i
+    assert "| 4.0 | 9.0 | 5.2 |" in table_i  # nudgeseg's, the paper method's, the paper's
+    iou_ii = md.split("### Table II (a)")[1].split("###")[0]
+    header = (
+        "| Sequence | nudgeseg (ours) | paper (ours) | paper: NudgeSeg (mono) "
+        "| single-large-nudge (ours) | paper: 0-MMS (event) |"
+    )
+    assert header in iou_ii
+    assert "| Rocks | 0.60 | 0.40 | 0.87 | 0.20 | 0.63 |" in iou_ii
+    everything = md.split("### All methods")[1].split("###")[0]
+    assert "| Rocks | paper | 0.40 |" in everything
+
+
 def test_small_evaluation_end_to_end(tmp_path: Path) -> None:
     """Two sequences, two trials, two methods (plus one noisy setting), small images,
     two worker processes; the report holds Tables I-III and the gallery its trials."""

@@ -102,6 +102,11 @@ def test_methods_registry() -> None:
     assert method_spec("random-policy", base).method.policy.kind == "random"
     assert not method_spec("no-propagation", base).method.propagation
     assert not method_spec("no-verification", base).method.verification
+    # paper: the method as printed, with the run's budget (SMALL: 2, not paper()'s 15).
+    paper = method_spec("paper", base)
+    assert paper.method == dataclasses.replace(NudgeSegConfig.paper(), max_nudges=2)
+    assert paper.method != base.method and paper.method.max_nudges == 2
+    assert dataclasses.replace(paper, method=base.method) == base  # nothing else changes
     with pytest.raises(ValueError, match="passive"):
         method_spec("passive-fh", base)
 

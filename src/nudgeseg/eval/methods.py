@@ -8,6 +8,9 @@ simulated interaction through :func:`nudgeseg.eval.trial.run_trial`, scored on i
 frame.
 
 - ``nudgeseg``: the default settings, with the run's robot (``--robot``, default arm).
+- ``paper``: NudgeSeg as printed, :meth:`NudgeSegConfig.paper()
+  <nudgeseg.perception.loop.NudgeSegConfig.paper>` (every addition beyond the paper
+  off), with the run's robot and nudge budget (``--max-nudges``).
 - ``nudgeseg-quadrotor``: the default settings on the quadrotor (camera drift, imprecise
   tool), whatever ``--robot`` says.
 - ``single-large-nudge``: one large nudge and no repeats; the regime the paper gives
@@ -191,6 +194,12 @@ def _with_method(**changes: Any) -> Callable[[TrialSpec], TrialSpec]:
     return configure
 
 
+def _as_printed(spec: TrialSpec) -> TrialSpec:
+    # The budget is the run's (--max-nudges), not part of what the paper prints.
+    paper = dataclasses.replace(NudgeSegConfig.paper(), max_nudges=spec.method.max_nudges)
+    return dataclasses.replace(spec, method=paper)
+
+
 def _random_policy(spec: TrialSpec) -> TrialSpec:
     policy = dataclasses.replace(spec.method.policy, kind="random")
     return dataclasses.replace(spec, method=dataclasses.replace(spec.method, policy=policy))
@@ -199,6 +208,13 @@ def _random_policy(spec: TrialSpec) -> TrialSpec:
 METHODS: dict[str, Method] = {
     "nudgeseg": Method(
         "nudgeseg", "active", "NudgeSeg, default settings", lambda s: s, paper_column="NudgeSeg"
+    ),
+    "paper": Method(
+        "paper",
+        "active",
+        "NudgeSeg as printed: every addition beyond the paper off",
+        _as_printed,
+        paper_column="NudgeSeg",
     ),
     "nudgeseg-quadrotor": Method(
         "nudgeseg-quadrotor",
@@ -247,7 +263,13 @@ METHODS: dict[str, Method] = {
 
 #: What ``--methods`` defaults to, and Table II's methods in its column order.
 DEFAULT_METHODS: tuple[str, ...] = tuple(METHODS)
-TABLE_II_METHODS: tuple[str, ...] = ("nudgeseg", "single-large-nudge", "passive-fh", "passive-ws")
+TABLE_II_METHODS: tuple[str, ...] = (
+    "nudgeseg",
+    "paper",
+    "single-large-nudge",
+    "passive-fh",
+    "passive-ws",
+)
 
 
 def resolve_methods(names: str | list[str] | tuple[str, ...]) -> tuple[str, ...]:

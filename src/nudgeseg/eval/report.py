@@ -267,7 +267,12 @@ def _fmt_paper(v: float | None, digits: int) -> str:
 
 
 def table_i(res: _Results) -> Table:
-    """Table I: sequences, N, N_avg (ours beside the paper's)."""
+    """Table I: sequences, N, N_avg (ours beside the paper's).
+
+    N_avg of the ``paper`` method (NudgeSeg as printed) stands beside nudgeseg's when the
+    run has it.
+    """
+    with_paper = "paper" in res.methods
     rows = []
     for s in res.sequences:
         spec = SEQUENCES.get(s)
@@ -277,17 +282,26 @@ def table_i(res: _Results) -> Table:
         navg = res.stat(s, "nudgeseg", "none", "nudges")
         ok = res.count(s, "nudgeseg", "none", failed=False)
         bad = res.count(s, "nudgeseg", "none", failed=True)
+        navg_cells = [navg.format(digits=1)]
+        if with_paper:
+            navg_cells.append(res.stat(s, "paper", "none", "nudges").format(digits=1))
         rows.append(
             [
                 _paper_seq_name(s),
                 n_range,
                 str(paper.get("N", "–")),
                 counts.format(digits=1),
-                navg.format(digits=1),
+                *navg_cells,
                 _fmt_paper(paper.get("N_avg"), 1),
                 f"{ok}" + (f" ({bad} failed)" if bad else ""),
             ]
         )
+    notes = [
+        "N_avg: mean number of nudges per trial of nudgeseg (mean ± 95 % CI over trials); "
+        "N_i: objects placed in a trial.",
+    ]
+    if with_paper:
+        notes.append("N_avg paper method: the same for the paper method (NudgeSeg as printed).")
     return Table(
         "Table I: evaluation sequences",
         [
@@ -296,14 +310,12 @@ def table_i(res: _Results) -> Table:
             "N (paper)",
             "mean N_i (ours)",
             "N_avg NudgeSeg (ours)",
+            *(["N_avg paper method (ours)"] if with_paper else []),
             "N_avg (paper)",
             "trials (ours)",
         ],
         rows,
-        [
-            "N_avg: mean number of nudges per trial of nudgeseg (mean ± 95 % CI over trials); "
-            "N_i: objects placed in a trial.",
-        ],
+        notes,
     )
 
 
@@ -311,14 +323,15 @@ def _table_ii_columns(res: _Results) -> list[tuple[str, str, int | None]]:
     """Columns of Table II: ``(header, our method or "", paper column index or None)``.
 
     Each of our methods stands right before the paper's column it stands in for:
-    nudgeseg | NudgeSeg (paper), single-large-nudge | 0-MMS (paper), then our passive
-    baselines | the paper's PointRend and Mask R-CNN columns.
+    nudgeseg, paper | NudgeSeg (paper), single-large-nudge | 0-MMS (paper), then our
+    passive baselines | the paper's PointRend and Mask R-CNN columns.
     """
     cols: list[tuple[str, str, int | None]] = []
     present = [m for m in TABLE_II_METHODS if m in res.methods]
-    for m, paper_index in (("nudgeseg", 0), ("single-large-nudge", 1)):
-        if m in present:
-            cols.append((f"{m} (ours)", m, None))
+    for ours, paper_index in ((("nudgeseg", "paper"), 0), (("single-large-nudge",), 1)):
+        for m in ours:
+            if m in present:
+                cols.append((f"{m} (ours)", m, None))
         cols.append((f"paper: {PAPER_TABLE_II_COLUMNS[paper_index]}", "", paper_index))
     for m in present:
         if METHODS[m].kind == "passive":
@@ -354,6 +367,7 @@ def table_ii(res: _Results) -> list[Table]:
         notes = []
         if letter == "a":
             notes.append(
+                "paper is our NudgeSeg as printed (every addition beyond the paper off); "
                 "single-large-nudge is our NudgeSeg ablation in the regime the paper gives 0-MMS "
                 "(one large nudge); passive-fh / passive-ws are scikit-image segmenters standing "
                 "where Mask R-CNN / PointRend stood (no COCO weights here), scored at their best "
