@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
 import time
 from collections.abc import Sequence
@@ -12,39 +11,21 @@ from pathlib import Path
 import numpy as np
 
 
-def _world_config(args: argparse.Namespace):  # noqa: ANN202
-    from nudgeseg.sim.world import CameraConfig, WorldConfig
-
-    cam = CameraConfig(
-        width=args.width,
-        height=args.height,
-        distance_m=args.camera_distance,
-        noise_std=args.noise,
-        blur_px=args.blur,
-    )
-    return WorldConfig(camera=cam)
-
-
 def _add_scene_args(p: argparse.ArgumentParser) -> None:
+    from nudgeseg.cli_config import add_world_args
+    from nudgeseg.robot.sim_robot import ROBOTS
+    from nudgeseg.sim.objects import OBJECT_SETS
+
     p.add_argument(
         "--objects",
         default="rocks",
-        help="object set (rocks, grassmoss, ycb, ycb-attached) or an object folder",
+        help=f"object set ({', '.join(OBJECT_SETS)}) or an object folder",
     )
     p.add_argument("--seed", type=int, default=0, help="scene seed (object choice, count, pile)")
     p.add_argument("--count", type=int, default=None, help="number of objects (default: drawn)")
-    p.add_argument("--robot", default="arm", help="embodiment: arm or quadrotor")
+    p.add_argument("--robot", default="arm", choices=tuple(ROBOTS), help="embodiment")
     p.add_argument("--ycb-dir", default=None, help="folder of YCB objects (or $NUDGESEG_YCB_DIR)")
-    p.add_argument("--width", type=int, default=800, help="image width, pixels")
-    p.add_argument("--height", type=int, default=600, help="image height, pixels")
-    p.add_argument(
-        "--camera-distance",
-        type=float,
-        default=None,
-        help="camera distance from the pile, m (default: per object set)",
-    )
-    p.add_argument("--noise", type=float, default=1.0, help="sensor noise std, grey levels")
-    p.add_argument("--blur", type=float, default=0.0, help="motion blur length, pixels")
+    add_world_args(p)
     p.add_argument(
         "--on-fault",
         choices=("retry", "raise"),
@@ -56,6 +37,7 @@ def _add_scene_args(p: argparse.ArgumentParser) -> None:
 def cmd_scene(args: argparse.Namespace) -> int:
     """Build a scene, take a frame, move the camera, take another; write ground truth."""
     from nudgeseg import io, viz
+    from nudgeseg.cli_config import world_config_from_args
     from nudgeseg.robot.sim_robot import SimRobot
     from nudgeseg.sim.scene import make_world
 
@@ -66,7 +48,7 @@ def cmd_scene(args: argparse.Namespace) -> int:
         args.seed,
         count=args.count,
         ycb_dir=args.ycb_dir,
-        config=_world_config(args),
+        config=world_config_from_args(args),
         on_fault=args.on_fault,
     )
     for f in faults:
@@ -127,12 +109,10 @@ def cmd_scene(args: argparse.Namespace) -> int:
 
 def cmd_run(args: argparse.Namespace) -> int:
     """Run one NudgeSeg trial end to end in the simulator and write its outputs."""
+    from nudgeseg.cli_config import configs_from_args
     from nudgeseg.eval.trial import TrialSpec, run_trial
-    from nudgeseg.perception.loop import NudgeSegConfig
 
-    method = NudgeSegConfig()
-    if args.max_nudges is not None:
-        method = dataclasses.replace(method, max_nudges=args.max_nudges)
+    world, method = configs_from_args(args)
     spec = TrialSpec(
         objects=args.objects,
         seed=args.seed,
@@ -140,7 +120,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         flow=args.flow,
         count=args.count,
         ycb_dir=args.ycb_dir,
-        world=_world_config(args),
+        world=world,
         method=method,
     )
     print(
@@ -180,6 +160,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.set_defaults(func=cmd_scene)
 
+    from nudgeseg.cli_config import add_method_args
+    from nudgeseg.perception.flow import FLOW_BACKENDS
+
     for name, hlp in (
         ("run", "run one NudgeSeg trial in the simulator"),
         ("demo", "run a trial with the defaults into ./nudgeseg-demo/"),
@@ -189,9 +172,10 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument(
             "--flow",
             default="dis",
-            help="flow: dis (default), pwc (learned) or oracle (ground truth)",
+            choices=tuple(FLOW_BACKENDS),
+            help="flow backend: dis (default), pwc (learned) or oracle (ground truth)",
         )
-        p.add_argument("--max-nudges", type=int, default=None, help="nudge budget")
+        add_method_args(p)
         if name == "run":
             p.add_argument("--out", required=True, help="output folder")
         else:

@@ -231,10 +231,21 @@ def test_flow_command_writes_flow_and_uncertainty(tmp_path: Path, method: str) -
     assert np.allclose(np.median(flow[10:-10, 10:-10].reshape(-1, 2), 0), [2, 1], atol=0.5)
 
 
-def test_flow_command_bad_input_raises_value_error(tmp_path: Path) -> None:
+def test_flow_command_bad_input_raises_value_error(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     a, b = write_pair(tmp_path)
     out = str(tmp_path / "o")
-    args = parse(["flow", str(a), str(b), "--method", "raft", "--out", out])
+    # Methods and presets are the registries' keys; the parser names the bad value.
+    assert cli_flow.FLOW_METHODS == ("dis", "pwc")
+    assert cli_flow.DIS_PRESETS == ("ultrafast", "fast", "medium")
+    for option, bad in (("--method", "raft"), ("--preset", "slow")):
+        with pytest.raises(SystemExit) as exit_info:
+            parse(["flow", str(a), str(b), option, bad, "--out", out])
+        assert exit_info.value.code == 2
+        assert f"invalid choice: '{bad}'" in capsys.readouterr().err
+    args = parse(["flow", str(a), str(b), "--out", out])
+    args.method = "raft"  # called without the parser
     with pytest.raises(ValueError, match="'raft'"):
         args.func(args)
     args = parse(["flow", str(a), str(tmp_path / "nope.png"), "--out", out])
@@ -244,7 +255,8 @@ def test_flow_command_bad_input_raises_value_error(tmp_path: Path) -> None:
     args = parse(["flow", str(a2), str(b2), "--method", "dis", "--out", out])
     with pytest.raises(ValueError, match="same size"):
         args.func(args)
-    args = parse(["flow", str(a), str(a), "--method", "dis", "--preset", "slow", "--out", out])
+    args = parse(["flow", str(a), str(a), "--method", "dis", "--out", out])
+    args.preset = "slow"
     with pytest.raises(ValueError, match="slow"):
         args.func(args)
 

@@ -23,6 +23,7 @@ __all__ = ["add_parsers", "build_settings", "build_blocks", "cmd_eval", "cmd_rep
 
 
 def _add_eval_args(p: argparse.ArgumentParser) -> None:
+    from nudgeseg.cli_config import add_method_args, add_world_args
     from nudgeseg.eval.methods import METHODS
     from nudgeseg.eval.sequences import DEFAULT_TRIALS, SEQUENCES
     from nudgeseg.robot.sim_robot import ROBOTS
@@ -71,14 +72,14 @@ def _add_eval_args(p: argparse.ArgumentParser) -> None:
     how.add_argument("--no-progress", action="store_true", help="no progress bar")
     how.add_argument("--no-report", action="store_true", help="do not write the report at the end")
     sim = p.add_argument_group("simulation")
-    sim.add_argument("--width", type=int, default=800, help="image width, pixels")
-    sim.add_argument("--height", type=int, default=600, help="image height, pixels")
+    add_world_args(sim, sensor=False)
     sim.add_argument(
         "--robot",
         default="arm",
-        help=f"embodiment of nudgeseg, its ablations and the passive frames: {', '.join(ROBOTS)}",
+        choices=tuple(ROBOTS),
+        help="embodiment of nudgeseg, its ablations and the passive frames",
     )
-    sim.add_argument("--max-nudges", type=int, default=None, help="NudgeSeg's nudge budget")
+    add_method_args(sim, budget_help="NudgeSeg's nudge budget (every active method's)")
     sim.add_argument("--ycb-dir", default=None, help="folder of YCB objects (or $NUDGESEG_YCB_DIR)")
 
 
@@ -109,17 +110,12 @@ def build_settings(args: argparse.Namespace) -> Any:
     ValueError
         On an unknown robot, a bad image size or budget, or a missing YCB folder.
     """
+    from nudgeseg.cli_config import configs_from_args
     from nudgeseg.eval.methods import EvalSettings
-    from nudgeseg.perception.loop import NudgeSegConfig
     from nudgeseg.robot.sim_robot import embodiment
-    from nudgeseg.sim.world import CameraConfig, WorldConfig
 
     embodiment(args.robot)
-    world = WorldConfig(camera=CameraConfig(width=args.width, height=args.height))
-    world.validate()
-    method = NudgeSegConfig()
-    if args.max_nudges is not None:
-        method = dataclasses.replace(method, max_nudges=args.max_nudges)
+    world, method = configs_from_args(args)
     ycb = args.ycb_dir if args.ycb_dir is not None else os.environ.get("NUDGESEG_YCB_DIR")
     if ycb:
         if not Path(ycb).is_dir():

@@ -11,14 +11,20 @@ from __future__ import annotations
 
 import argparse
 import time
+import typing
 from typing import Any
 
 import numpy as np
 
-__all__ = ["add_parsers", "cmd_train_flow", "cmd_flow", "FLOW_METHODS"]
+from nudgeseg.perception.flow import FLOW_BACKENDS, DISConfig
 
-FLOW_METHODS = ("pwc", "dis")
-"""Methods of the ``flow`` sub-command."""
+__all__ = ["add_parsers", "cmd_train_flow", "cmd_flow", "DIS_PRESETS", "FLOW_METHODS"]
+
+FLOW_METHODS: tuple[str, ...] = tuple(b for b in FLOW_BACKENDS if b != "oracle")
+"""Methods of the ``flow`` sub-command: the flow backends but the simulator's oracle."""
+
+DIS_PRESETS: tuple[str, ...] = typing.get_args(typing.get_type_hints(DISConfig)["preset"])
+"""The DIS presets :class:`~nudgeseg.perception.flow.DISConfig` accepts."""
 
 
 def cmd_train_flow(args: argparse.Namespace) -> int:
@@ -116,10 +122,13 @@ def add_parsers(subparsers: Any) -> None:
     p = subparsers.add_parser("flow", help="optical flow and its uncertainty between two images")
     p.add_argument("image_a", help="reference image A (flow goes from A to B)")
     p.add_argument("image_b", help="moving image B, same size as A")
-    p.add_argument("--method", default="pwc", help="flow method: pwc (default) or dis")
+    p.add_argument("--method", default="pwc", choices=FLOW_METHODS, help="flow method")
     p.add_argument("--weights", default=None, help="PWC-Net weights (default: the shipped ones)")
     p.add_argument(
-        "--preset", default=None, help="DIS preset: ultrafast, fast or medium (default ultrafast)"
+        "--preset",
+        default=None,
+        choices=DIS_PRESETS,
+        help=f"DIS preset (default {DISConfig().preset})",
     )
     p.add_argument("--out", required=True, help="output folder")
     p.set_defaults(func=cmd_flow)

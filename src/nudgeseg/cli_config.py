@@ -1,0 +1,124 @@
+"""Command-line arguments to configs: the one place the CLI builds them.
+
+:func:`add_world_args` and :func:`add_method_args` add the options,
+:func:`configs_from_args` (or :func:`world_config_from_args` alone) turns the parsed
+arguments into a :class:`~nudgeseg.sim.world.WorldConfig` and a
+:class:`~nudgeseg.perception.loop.NudgeSegConfig`. Every sub-command that simulates
+(``scene``, ``run``, ``demo``, ``eval``) goes through them, so one option means one thing
+everywhere.
+
+A sub-command need not offer every option: an attribute missing from the namespace
+keeps the config's default (``eval`` has no sensor options, its ``--noise`` is the flow
+noise of Table III; hence the sensor noise's ``dest`` is ``sensor_noise``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from nudgeseg.perception.loop import NudgeSegConfig
+    from nudgeseg.sim.world import WorldConfig
+
+__all__ = [
+    "add_method_args",
+    "add_world_args",
+    "configs_from_args",
+    "method_config_from_args",
+    "world_config_from_args",
+]
+
+
+def add_world_args(parser: Any, *, sensor: bool = True) -> None:
+    """Add the camera options: ``--width``, ``--height`` and, with ``sensor``, the
+    camera distance, sensor noise and motion blur.
+
+    ``parser`` is an :class:`argparse.ArgumentParser` or an argument group of one.
+    """
+    parser.add_argument("--width", type=int, default=800, help="image width, pixels")
+    parser.add_argument("--height", type=int, default=600, help="image height, pixels")
+    if not sensor:
+        return
+    parser.add_argument(
+        "--camera-distance",
+        type=float,
+        default=None,
+        help="camera distance from the pile, m (default: per object set)",
+    )
+    parser.add_argument(
+        "--noise",
+        dest="sensor_noise",
+        metavar="STD",
+        type=float,
+        default=1.0,
+        help="sensor noise std, grey levels",
+    )
+    parser.add_argument("--blur", type=float, default=0.0, help="motion blur length, pixels")
+
+
+def add_method_args(parser: Any, *, budget_help: str = "nudge budget") -> None:
+    """Add NudgeSeg's options: ``--max-nudges`` (default: the config's)."""
+    parser.add_argument("--max-nudges", type=int, default=None, help=budget_help)
+
+
+def world_config_from_args(args: argparse.Namespace) -> WorldConfig:
+    """The validated world config of the options :func:`add_world_args` added.
+
+    Raises
+    ------
+    ValueError
+        On a bad value (too small an image, negative noise, ...); the message names it.
+    """
+    from nudgeseg.sim.world import CameraConfig, WorldConfig
+
+    given = vars(args)
+    default = CameraConfig()
+    camera = CameraConfig(
+        width=given.get("width", default.width),
+        height=given.get("height", default.height),
+        distance_m=given.get("camera_distance", default.distance_m),
+        noise_std=given.get("sensor_noise", default.noise_std),
+        blur_px=given.get("blur", default.blur_px),
+    )
+    world = WorldConfig(camera=camera)
+    world.validate()
+    return world
+
+
+def method_config_from_args(args: argparse.Namespace) -> NudgeSegConfig:
+    """NudgeSeg's default config with the options :func:`add_method_args` added.
+
+    Raises
+    ------
+    ValueError
+        On a budget below 1.
+    """
+    from nudgeseg.perception.loop import NudgeSegConfig
+
+    method = NudgeSegConfig()
+    budget = vars(args).get("max_nudges")
+    if budget is not None:
+        method = dataclasses.replace(method, max_nudges=budget)
+    return method
+
+
+def configs_from_args(args: argparse.Namespace) -> tuple[WorldConfig, NudgeSegConfig]:
+    """The world and NudgeSeg configs of parsed command-line arguments.
+
+    Parameters
+    ----------
+    args : the namespace of a parser that :func:`add_world_args` and
+        :func:`add_method_args` added options to; missing attributes keep the defaults.
+
+    Returns
+    -------
+    ``(world, method)``, both validated.
+
+    Raises
+    ------
+    ValueError
+        On a bad value; the message names it.
+    """
+    return world_config_from_args(args), method_config_from_args(args)
