@@ -135,6 +135,7 @@ def test_paper_method_stands_beside_nudgeseg(tmp_path: Path) -> None:
     assert "| Rocks | paper | 0.40 |" in everything
 
 
+@pytest.mark.slow
 def test_small_evaluation_end_to_end(tmp_path: Path) -> None:
     """Two sequences, two trials, two methods (plus one noisy setting), small images,
     two worker processes; the report holds Tables I-III and the gallery its trials."""

@@ -309,6 +309,7 @@ def _lines(path: Path) -> list[str]:
     return path.read_text().splitlines() if path.is_file() else []
 
 
+@pytest.mark.slow
 def test_a_killed_run_resumes_with_every_trial_exactly_once(tmp_path: Path) -> None:
     out = tmp_path / "run"
     results = out / RESULTS_NAME
@@ -350,6 +351,7 @@ def test_a_killed_run_resumes_with_every_trial_exactly_once(tmp_path: Path) -> N
 # ------------------------------------------------------------------------------ Ray
 
 
+@pytest.mark.slow
 def test_ray_path_with_a_local_instance(tmp_path: Path) -> None:
     ray = pytest.importorskip("ray", reason="ray is not installed (pip install ray)")
     ray.init(

@@ -7,11 +7,13 @@ import json
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from nudgeseg.cli import main
 from nudgeseg.io import read_labels
 
 
+@pytest.mark.slow
 def test_nudgeseg_run_segments_a_rocks_pile(tmp_path: Path) -> None:
     out = tmp_path / "run"
     assert main(["run", "--objects", "rocks", "--seed", "2", "--out", str(out)]) == 0

@@ -178,6 +178,7 @@ def test_make_batch_augmentations_keep_flow_exact() -> None:
         assert with_flow < 1.0 and (without > 3.0 or np.abs(b.flow[i]).max() == 0)
 
 
+@pytest.mark.slow
 def test_train_flow_writes_loadable_weights_and_resumes(tmp_path: Path) -> None:
     data = synthetic_arrays()
     cfg = FlowTrainConfig(batch_size=2, crop=(64, 64), warmup_steps=1, checkpoint_every_s=1e9)
