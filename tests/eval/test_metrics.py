@@ -429,6 +429,28 @@ def test_bad_label_images_raise_value_error_naming_them(pred, gt, pattern):
 
 
 @pytest.mark.parametrize(
+    "bad",
+    [
+        [[0, 1]],
+        np.zeros((4, 4, 2), np.uint16),
+        np.zeros((0, 4), np.uint16),
+        np.zeros((4, 4), np.float32),
+        np.zeros((4, 4), bool),
+        np.full((4, 4), -2, np.int32),
+    ],
+)
+def test_label_errors_have_the_words_of_check_labels(bad):
+    # The scorer's label check is check_labels' (but for its uint16 bound): same words.
+    from nudgeseg.perception.checks import check_labels
+
+    with pytest.raises(ValueError) as theirs:
+        check_labels("gt", bad)
+    with pytest.raises(ValueError) as ours:
+        score_segmentation(np.zeros((4, 4), np.uint16), bad)
+    assert str(ours.value) == str(theirs.value)
+
+
+@pytest.mark.parametrize(
     "knobs",
     [
         {"min_visible_px": -1},

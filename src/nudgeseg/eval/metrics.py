@@ -384,17 +384,20 @@ def _nan_low(x: float) -> float:
 
 
 def _check_label_image(a: Any, name: str) -> NDArray[np.integer]:
+    # nudgeseg.perception.checks.check_labels with its messages, but neither bounded to
+    # uint16 nor cast: scores take any non-negative integer labels and report them as
+    # given (gt_labels), and pred and gt must share a dtype.
     if not isinstance(a, np.ndarray):
-        raise ValueError(f"{name} must be a numpy ndarray label image, got {type(a).__name__}")
+        raise ValueError(f"{name} must be a (H, W) uint16 numpy array, got {type(a).__name__}")
     if a.ndim != 2 or a.size == 0:
-        raise ValueError(f"{name} must be a non-empty (H, W) label image, got shape {a.shape}")
+        raise ValueError(f"{name} must be a non-empty 2-D (H, W) array, got shape {a.shape}")
     if not np.issubdtype(a.dtype, np.integer):
-        raise ValueError(f"{name} must have an integer dtype (uint16 labels), got {a.dtype}")
+        raise ValueError(f"{name} must have an integer dtype (uint16), got {a.dtype}")
     if np.issubdtype(a.dtype, np.signedinteger):
-        low = a.min()
+        low = int(a.min())
         if low < 0:
             raise ValueError(
-                f"{name} holds negative label {int(low)}; labels are 0 (background) or 1..K"
+                f"{name} has negative labels (min {low}); 0 is background, 1..K segments"
             )
     return a
 
