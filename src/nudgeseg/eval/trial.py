@@ -19,7 +19,12 @@ from numpy.typing import NDArray
 
 from nudgeseg import io, viz
 from nudgeseg.eval.metrics import SegmentationScores, score_segmentation
-from nudgeseg.perception.flow import FlowEstimator, FlowResult, make_flow_estimator
+from nudgeseg.perception.flow import (
+    FLOW_BACKENDS,
+    FlowEstimator,
+    FlowResult,
+    make_flow_estimator,
+)
 from nudgeseg.perception.loop import (
     LoopHooks,
     NudgeSegConfig,
@@ -34,7 +39,7 @@ from nudgeseg.robot.sim_robot import SimOracle, SimRobot
 from nudgeseg.sim.scene import make_world
 from nudgeseg.sim.world import WorldConfig
 
-FLOW_CHOICES = ("dis", "oracle", "pwc")
+FLOW_CHOICES: tuple[str, ...] = tuple(FLOW_BACKENDS)  # the flow backends a trial can use
 
 
 class NoisyFlow:
