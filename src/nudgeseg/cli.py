@@ -193,8 +193,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``nudgeseg`` console script."""
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    return run_command(build_parser().parse_args(argv))
+
+
+def run_command(args: argparse.Namespace) -> int:
+    """Run the sub-command of parsed arguments; its exit status.
+
+    Bad input (a ``ValueError``, a bad object folder, a faulty scene, a missing file) is
+    one line on stderr and status 2; Ctrl-C is status 130.
+    """
     from nudgeseg.sim.objects import ObjectFolderError
     from nudgeseg.sim.world import SceneFault
 

@@ -211,15 +211,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Run ``eval`` or ``report`` without the rest of the ``nudgeseg`` command line."""
     parser = argparse.ArgumentParser(prog="nudgeseg", description=__doc__.splitlines()[0])
     add_parsers(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(argv)
-    try:
-        return int(args.func(args))
-    except ValueError as exc:
-        print(f"nudgeseg {args.command}: error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"nudgeseg {args.command}: interrupted", file=sys.stderr)
-        return 130
+    from nudgeseg.cli import run_command
+
+    return run_command(parser.parse_args(argv))
 
 
 if __name__ == "__main__":

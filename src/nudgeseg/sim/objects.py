@@ -26,7 +26,7 @@ from __future__ import annotations
 import json
 import struct
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import lru_cache
 from pathlib import Path
 
@@ -264,18 +264,7 @@ def _centred(part: ObjectPart) -> ObjectPart:
 
 
 def _with_offset(part: ObjectPart, offset: NDArray[np.float64]) -> ObjectPart:
-    return ObjectPart(
-        name=part.name,
-        vertices=part.vertices,
-        mesh=part.mesh,
-        mesh_file=part.mesh_file,
-        scale=part.scale,
-        texture=part.texture,
-        rgba=part.rgba,
-        mass_kg=part.mass_kg,
-        density=part.density,
-        offset=np.asarray(offset, dtype=np.float64),
-    )
+    return replace(part, offset=np.asarray(offset, dtype=np.float64))
 
 
 def single(part: ObjectPart) -> ObjectGroup:
