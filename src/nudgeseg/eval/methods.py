@@ -3,9 +3,9 @@
 Every method runs on the same trials (a sequence and a seed, :mod:`.sequences`). Two
 kinds:
 
-*Active* methods are NudgeSeg with one thing changed (:data:`METHODS`); each is one
-simulated interaction through :func:`nudgeseg.eval.trial.run_trial`, scored on its final
-frame.
+*Active* methods are NudgeSeg with one thing changed, or (``paper``) with every addition
+beyond the paper taken out (:data:`METHODS`); each is one simulated interaction
+through :func:`nudgeseg.eval.trial.run_trial`, scored on its final frame.
 
 - ``nudgeseg``: the default settings, with the run's robot (``--robot``, default arm).
 - ``paper``: NudgeSeg as printed, :meth:`NudgeSegConfig.paper()
