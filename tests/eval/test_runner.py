@@ -102,6 +102,11 @@ def test_methods_registry() -> None:
     assert method_spec("random-policy", base).method.policy.kind == "random"
     assert not method_spec("no-propagation", base).method.propagation
     assert not method_spec("no-verification", base).method.verification
+    # paper: the method as printed, with the run's budget (SMALL: 2, not paper()'s 15).
+    paper = method_spec("paper", base)
+    assert paper.method == dataclasses.replace(NudgeSegConfig.paper(), max_nudges=2)
+    assert paper.method != base.method and paper.method.max_nudges == 2
+    assert dataclasses.replace(paper, method=base.method) == base  # nothing else changes
     with pytest.raises(ValueError, match="passive"):
         method_spec("passive-fh", base)
 
@@ -304,6 +309,7 @@ def _lines(path: Path) -> list[str]:
     return path.read_text().splitlines() if path.is_file() else []
 
 
+@pytest.mark.slow
 def test_a_killed_run_resumes_with_every_trial_exactly_once(tmp_path: Path) -> None:
     out = tmp_path / "run"
     results = out / RESULTS_NAME
@@ -345,6 +351,7 @@ def test_a_killed_run_resumes_with_every_trial_exactly_once(tmp_path: Path) -> N
 # ------------------------------------------------------------------------------ Ray
 
 
+@pytest.mark.slow
 def test_ray_path_with_a_local_instance(tmp_path: Path) -> None:
     ray = pytest.importorskip("ray", reason="ray is not installed (pip install ray)")
     ray.init(
