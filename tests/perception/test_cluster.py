@@ -248,8 +248,8 @@ def test_cluster_inputs_are_validated() -> None:
         motion_mask(img, img, np.zeros((H, W - 1, 2), np.float32))
     with pytest.raises(ValueError, match="tau_d must exceed grid_step"):
         ClusterConfig(tau_d=4.0, grid_step=4)
-    with pytest.raises(ValueError, match="patch_px"):
-        ClusterConfig(patch_px=4)
+    with pytest.raises(ValueError, match="patch_radius_px"):
+        ClusterConfig(patch_radius_px=-1)
 
 
 def test_no_motion_gives_empty_labels() -> None:

@@ -21,18 +21,21 @@ this module.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
-import scipy.ndimage as ndi
 import scipy.sparse as sp
 from numpy.typing import NDArray
 from sklearn.cluster import DBSCAN
 
+from nudgeseg.perception.affine import MIN_SAMPLES, AffineMotion
 from nudgeseg.perception.checks import check_flow, check_image, check_labels, check_mask
 from nudgeseg.perception.flow import warp_by_flow
+from nudgeseg.perception.morphology import disk, fill_holes, open_mask, segment_windows
 
 __all__ = [
     "ClusterConfig",
@@ -64,17 +67,17 @@ class ClusterConfig:
     min_inlier_fraction: float = 0.3  # below this, the homography is rejected (identity used)
     identity_tol_px: float = 0.05  # a homography moving no image corner further is the identity
     halo_removal: bool = True  # photometric tests that keep masks on the objects' edges
-    # Side of the box over which photometric errors are averaged, pixels. Evidence is
-    # spread over the box (see _window_evidence), so the box also sets how far masks
-    # overreach an object's edge; 5 px against 7 px: mean IoU 0.745 against 0.719 on
-    # the rocks (20 tuning scenes, DIS).
-    patch_px: int = 5
+    # Radius r of the (2r + 1)-pixel square over which photometric errors are averaged,
+    # pixels. Evidence is spread over the square (see _window_evidence), so it also sets
+    # how far masks overreach an object's edge; side 5 px against 7 px (r = 2 against 3):
+    # mean IoU 0.745 against 0.719 on the rocks (20 tuning scenes, DIS).
+    patch_radius_px: int = 2
     photometric_ratio: float = 1.5  # evidence iff e_background > ratio * e_motion + margin
     photometric_margin: float = 3.0  # grey levels of slack for sensor and interpolation noise
     # A motion explains a pixel only if its error is also below inlier_factor times the
     # median error of the pixels it explains (its own noise level), see _window_evidence.
     inlier_factor: float = 2.0
-    open_px: int = 3  # opening of the motion masks against isolated pixels, pixels (0 = off)
+    open_radius_px: int = 1  # disk opening the motion masks against isolated pixels (0 = off)
     fill_holes: bool = True  # fill holes of the motion masks (untextured object interiors)
     refine_band_px: int = 12  # how far refinement may move a segment's edge, pixels (0 = off)
     texture_floor: float = 4.0  # both errors below this = no photometric evidence, grey levels
@@ -83,6 +86,12 @@ class ClusterConfig:
     affine_inlier_px: float = 1.0  # RANSAC inlier threshold of a cluster's affine motion, px
     split_fraction: float = 0.2  # a cluster with more outliers than this is split further
     split_gap_px: float = 2.0  # a further motion must differ from the others by this, px
+    # Radius of the median filter that smooths the choice of motion per pixel, so that a
+    # band of blended flow splits at its middle, pixels (0 = off).
+    split_smooth_radius_px: int = 2
+    # Not in the paper: each connected piece of a final segment becomes a segment of its
+    # own (see _split_disconnected); False keeps a segment's pieces one segment.
+    split_disconnected: bool = True
 
     def __post_init__(self) -> None:
         if not self.grid_step >= 1:
@@ -105,7 +114,13 @@ class ClusterConfig:
         for name in ("min_samples", "homography_step"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("min_segment_area", "open_px", "refine_band_px"):
+        for name in (
+            "min_segment_area",
+            "open_radius_px",
+            "refine_band_px",
+            "patch_radius_px",
+            "split_smooth_radius_px",
+        ):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if not self.ransac_threshold_px > 0:
@@ -114,8 +129,6 @@ class ClusterConfig:
             raise ValueError(
                 f"min_inlier_fraction must be in [0, 1], got {self.min_inlier_fraction}"
             )
-        if self.patch_px < 1 or self.patch_px % 2 == 0:
-            raise ValueError(f"patch_px must be a positive odd integer, got {self.patch_px}")
         if not self.photometric_ratio >= 1:
             raise ValueError(f"photometric_ratio must be >= 1, got {self.photometric_ratio}")
         if not self.inlier_factor >= 1:
@@ -169,14 +182,20 @@ def _is_identity(homography: NDArray[np.float64], shape: tuple[int, int], tol: f
     return bool(np.abs(moved - corners).max() <= tol)
 
 
+# cv2.findHomography's RANSAC: iterations and confidence of its adaptive stop.
+_HOMOGRAPHY_MAX_ITERS = 2000
+_HOMOGRAPHY_CONFIDENCE = 0.995
+# Fewest correspondences worth a homography fit (four determine one).
+_HOMOGRAPHY_MIN_POINTS = 8
+
+
 def _fit_table_homography(
-    flow: NDArray[np.float32],
-    valid: NDArray[np.bool_] | None,
-    step: int,
-    ransac_threshold_px: float,
-    min_inlier_fraction: float,
+    flow: NDArray[np.float32], valid: NDArray[np.bool_] | None, config: ClusterConfig
 ) -> NDArray[np.float64]:
+    """RANSAC homography of the flow's dominant plane, or the identity (see
+    :func:`compensate_camera_motion`)."""
     h, w = flow.shape[:2]
+    step = config.homography_step
     off = step // 2
     ys, xs = np.mgrid[off:h:step, off:w:step]
     if valid is not None:
@@ -184,49 +203,68 @@ def _fit_table_homography(
         ys, xs = ys[keep], xs[keep]
     else:
         ys, xs = ys.ravel(), xs.ravel()
-    if len(xs) < 8:
+    if len(xs) < _HOMOGRAPHY_MIN_POINTS:
         return np.eye(3)
     src = np.stack([xs, ys], axis=1).astype(np.float32)
     dst = src + flow[ys, xs]
     fitted, inliers = cv2.findHomography(
-        src, dst, cv2.RANSAC, ransac_threshold_px, maxIters=2000, confidence=0.995
+        src,
+        dst,
+        cv2.RANSAC,
+        config.ransac_threshold_px,
+        maxIters=_HOMOGRAPHY_MAX_ITERS,
+        confidence=_HOMOGRAPHY_CONFIDENCE,
     )
     if fitted is None or inliers is None or not np.all(np.isfinite(fitted)):
         return np.eye(3)
-    if inliers.mean() < min_inlier_fraction or abs(fitted[2, 2]) < 1e-12:
+    if inliers.mean() < config.min_inlier_fraction or abs(fitted[2, 2]) < 1e-12:
         return np.eye(3)
     return np.asarray(fitted / fitted[2, 2], dtype=np.float64)
+
+
+def _compensate(
+    flow: NDArray[np.float32], valid: NDArray[np.bool_] | None, config: ClusterConfig
+) -> tuple[NDArray[np.float32], NDArray[np.float64]]:
+    """:func:`compensate_camera_motion` without the checks; returns ``flow`` itself
+    (no copy) when the homography is the identity."""
+    homography = _fit_table_homography(flow, valid, config)
+    if _is_identity(homography, flow.shape[:2], config.identity_tol_px):
+        return flow, np.eye(3)
+    return flow - homography_flow(homography, flow.shape[:2]), homography
 
 
 def compensate_camera_motion(
     flow: NDArray[np.float32],
     *,
     valid: NDArray[np.bool_] | None = None,
-    step: int = 12,
-    ransac_threshold_px: float = 1.0,
-    min_inlier_fraction: float = 0.3,
-    identity_tol_px: float = 0.05,
+    config: ClusterConfig = ClusterConfig(),
+    step: int | None = None,
+    ransac_threshold_px: float | None = None,
+    min_inlier_fraction: float | None = None,
+    identity_tol_px: float | None = None,
 ) -> tuple[NDArray[np.float32], NDArray[np.float64]]:
     """Subtract the table plane's homography from a flow field.
 
     The table is planar (Sec. I-A), so while the camera drifts the table's image moves by
     a homography ``H``. ``H`` is fitted by RANSAC (``cv2.findHomography``) to the
-    correspondences ``x -> x + flow(x)`` on a grid of stride ``step``; the table is the
+    correspondences ``x -> x + flow(x)`` on a grid of stride ``homography_step``; the table is the
     dominant plane in view, so its motion wins the consensus and moving objects are
     outliers. When the camera is still, the table's flow is zero and ``H`` is the
     identity up to noise; a fit that moves no image corner by more than
     ``identity_tol_px`` is snapped to the identity, so object-motion flow passes
-    unchanged.
+    unchanged. If fewer than ``min_inlier_fraction`` of the correspondences are
+    inliers, no plane dominates and the identity is used (nothing is subtracted).
 
     Parameters
     ----------
     flow : (H, W, 2) float32, (dx, dy) pixels, reference -> moving.
     valid : optional (H, W) bool; only these pixels are used for the fit.
-    step : grid stride of the correspondences, pixels.
-    ransac_threshold_px : RANSAC inlier threshold, pixels.
-    min_inlier_fraction : if fewer correspondences than this fraction are inliers, no
-        plane dominates and the identity is used (nothing is subtracted).
-    identity_tol_px : snapping tolerance, pixels.
+    config : ``homography_step`` (grid stride of the correspondences, pixels),
+        ``ransac_threshold_px``, ``min_inlier_fraction`` and ``identity_tol_px``; see
+        :class:`ClusterConfig`.
+    step, ransac_threshold_px, min_inlier_fraction, identity_tol_px : optional
+        overrides of ``config.homography_step`` and the fields of the same names (the
+        older way to call this function).
 
     Returns
     -------
@@ -236,12 +274,19 @@ def compensate_camera_motion(
     flow = check_flow("flow", flow)
     if valid is not None:
         valid = check_mask("valid", valid, flow.shape[:2])
-    if step < 1:
+    if step is not None and step < 1:
         raise ValueError(f"step must be >= 1, got {step}")
-    homography = _fit_table_homography(flow, valid, step, ransac_threshold_px, min_inlier_fraction)
-    if _is_identity(homography, flow.shape[:2], identity_tol_px):
-        return flow.copy(), np.eye(3)
-    return flow - homography_flow(homography, flow.shape[:2]), homography
+    overrides: dict[str, Any] = {
+        "homography_step": step,
+        "ransac_threshold_px": ransac_threshold_px,
+        "min_inlier_fraction": min_inlier_fraction,
+        "identity_tol_px": identity_tol_px,
+    }
+    given = {k: v for k, v in overrides.items() if v is not None}
+    if given:
+        config = dataclasses.replace(config, **given)
+    residual, homography = _compensate(flow, valid, config)
+    return (flow.copy() if residual is flow else residual), homography
 
 
 # --------------------------------------------------------------------------- photometry
@@ -251,8 +296,10 @@ def _abs_error(warped: NDArray[np.uint8], reference: NDArray[np.uint8]) -> NDArr
     return np.asarray(cv2.absdiff(warped, reference), dtype=np.uint8)
 
 
-def _box(err: NDArray[np.uint8], size: int) -> NDArray[np.float32]:
-    out = cv2.boxFilter(err, cv2.CV_32F, (size, size), borderType=cv2.BORDER_REFLECT)
+def _box(err: NDArray[np.uint8], radius_px: int) -> NDArray[np.float32]:
+    """Mean of ``err`` over the (2r + 1)-pixel square around each pixel, float32."""
+    side = 2 * radius_px + 1
+    out = cv2.boxFilter(err, cv2.CV_32F, (side, side), borderType=cv2.BORDER_REFLECT)
     return np.asarray(out, dtype=np.float32)
 
 
@@ -266,7 +313,7 @@ def _window_evidence(
     """Pixels with clear photometric evidence for a motion hypothesis over the table's.
 
     ``err_*`` are per-pixel absolute errors (grey levels) of the background and the
-    motion hypothesis, ``e_*`` their box averages over ``patch_px``. A window passes if
+    motion hypothesis, ``e_*`` their box averages over ``patch_radius_px``. A window passes if
     ``e_bg > photometric_ratio * e_k + photometric_margin`` (the motion explains it much
     better) and ``e_k`` is below ``inlier_factor`` times the median ``e_k`` of passing
     windows: where both hypotheses are wrong (table that the object covers in frame j)
@@ -287,28 +334,19 @@ def _window_evidence(
         )
         passes &= e_k < level
     accepted = passes.view(np.uint8)
-    if config.patch_px > 1:
-        square = np.ones((config.patch_px, config.patch_px), np.uint8)
+    if config.patch_radius_px > 0:
+        side = 2 * config.patch_radius_px + 1
+        square = np.ones((side, side), np.uint8)
         accepted = np.asarray(cv2.dilate(accepted, square), dtype=np.uint8)
     margin = int(np.ceil(config.photometric_margin))
     veto = err_k > cv2.add(err_bg, np.full_like(err_bg, min(margin, 255)))
     return accepted.astype(bool) & ~veto
 
 
-def _fill_holes(mask: NDArray[np.uint8]) -> NDArray[np.uint8]:
-    """Fill the holes of a 0/1 uint8 mask: background not connected to the image border."""
-    h, w = mask.shape
-    padded = np.zeros((h + 2, w + 2), np.uint8)
-    padded[1:-1, 1:-1] = mask
-    cv2.floodFill(padded, None, (0, 0), 2)
-    return (padded[1:-1, 1:-1] != 2).view(np.uint8)
-
-
-def _open(mask: NDArray[np.uint8], size: int) -> NDArray[np.uint8]:
-    if size <= 1:
-        return mask
-    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (size, size))
-    return np.asarray(cv2.morphologyEx(mask, cv2.MORPH_OPEN, kernel), dtype=np.uint8)
+def _open_and_fill(mask: NDArray[np.uint8], config: ClusterConfig) -> NDArray[np.uint8]:
+    """A 0/1 motion mask opened by ``open_radius_px`` and, with ``fill_holes``, filled."""
+    mask = open_mask(mask, config.open_radius_px)
+    return fill_holes(mask).view(np.uint8) if config.fill_holes else mask
 
 
 def _target_inside(flow: NDArray[np.float32]) -> NDArray[np.bool_]:
@@ -345,12 +383,12 @@ def _background_error(
     ref: NDArray[np.uint8],
     mov: NDArray[np.uint8],
     background_flow: NDArray[np.float32] | None,
-    patch_px: int,
+    patch_radius_px: int,
 ) -> tuple[NDArray[np.uint8], NDArray[np.float32]]:
     """Per-pixel and box-averaged error of the table's motion hypothesis."""
     warped = mov if background_flow is None else warp_by_flow(mov, background_flow)
     err = _abs_error(warped, ref)
-    return err, _box(err, patch_px)
+    return err, _box(err, patch_radius_px)
 
 
 def _motion_mask(
@@ -367,11 +405,9 @@ def _motion_mask(
     if config.halo_removal and background is not None:
         err_bg, e_bg = background
         err_flow = _abs_error(warp_by_flow(mov, flow), ref)
-        evidence = _window_evidence(err_bg, err_flow, e_bg, _box(err_flow, config.patch_px), config)
-        m = _open(evidence.view(np.uint8), config.open_px)
-        if config.fill_holes:
-            m = _fill_holes(m)
-        moving &= m.view(bool)
+        e_flow = _box(err_flow, config.patch_radius_px)
+        evidence = _window_evidence(err_bg, err_flow, e_bg, e_flow, config)
+        moving &= _open_and_fill(evidence.view(np.uint8), config).view(bool)
     if valid is not None:
         moving &= valid
     return moving
@@ -395,7 +431,7 @@ def motion_mask(
     - with ``halo_removal``: the flow explains the two images clearly better than the
       table's motion does. With per-pixel errors ``|I_j(x + f_bg(x)) - I_i(x)|``
       (``f_bg`` = the table's flow, zero for a still camera) and
-      ``|I_j(x + f(x)) - I_i(x)|``, averaged over ``patch_px`` windows, the test of
+      ``|I_j(x + f(x)) - I_i(x)|``, averaged over ``patch_radius_px`` windows, the test of
       :func:`_window_evidence` must pass.
 
     Why the photometric test removes the halo: on the table just outside a pushed object
@@ -405,7 +441,7 @@ def motion_mask(
     it and the test fails too. On the textured object the table hypothesis is wrong and
     the flow right. Untextured object interiors (both errors at noise level) are
     recovered by filling the holes of the mask (``fill_holes``), which needs the object's
-    textured rim to move. A small opening (``open_px``) removes isolated pixels where
+    textured rim to move. A small opening (``open_radius_px``) removes isolated pixels where
     texture repeats by chance. Where DIS smears the flow inside the object's rim, this
     mask is too small; :func:`refine_segments` recovers the rim.
 
@@ -434,7 +470,7 @@ def motion_mask(
     if valid is not None:
         valid = check_mask("valid", valid, ref.shape)
     background = (
-        _background_error(ref, mov, background_flow, config.patch_px)
+        _background_error(ref, mov, background_flow, config.patch_radius_px)
         if config.halo_removal
         else None
     )
@@ -633,31 +669,17 @@ def cluster_flow(
     return _cluster_moving(flow, moving, config)
 
 
-def _compensate(
-    flow: NDArray[np.float32], valid: NDArray[np.bool_] | None, config: ClusterConfig
-) -> tuple[NDArray[np.float32], NDArray[np.float64]]:
-    homography = _fit_table_homography(
-        flow, valid, config.homography_step, config.ransac_threshold_px, config.min_inlier_fraction
-    )
-    if _is_identity(homography, flow.shape[:2], config.identity_tol_px):
-        return flow, np.eye(3)
-    return flow - homography_flow(homography, flow.shape[:2]), homography
-
-
 def _split_disconnected(labels: NDArray[np.uint16], min_area: int) -> NDArray[np.uint16]:
     """One segment per connected piece of each label; pieces below ``min_area`` go.
 
-    DBSCAN links grid points through the flow smeared over the table between two
-    objects that moved alike; once the motion mask and the refinement have removed that
-    table, the cluster falls into pieces, one per object, which must not stay one
-    segment.
+    Not in the paper (``split_disconnected``). DBSCAN links grid points through the flow
+    smeared over the table between two objects that moved alike; once the motion mask
+    and the refinement have removed that table, the cluster falls into pieces, one per
+    object, which must not stay one segment.
     """
     out = np.zeros_like(labels)
     nxt = 1
-    boxes: list[tuple[slice, slice] | None] = ndi.find_objects(labels)  # type: ignore[assignment]
-    for k, box in enumerate(boxes, start=1):
-        if box is None:
-            continue
+    for k, box in segment_windows(labels):
         n, comp, stats, _ = cv2.connectedComponentsWithStats(
             (labels[box] == k).view(np.uint8), connectivity=8
         )
@@ -670,19 +692,75 @@ def _split_disconnected(labels: NDArray[np.uint16], min_area: int) -> NDArray[np
 
 # --------------------------------------------------------------------------- affine split
 
+#: A further motion of a cluster must hold at least this many times ``min_segment_area``
+#: of grid samples' pixels: a band of blended flow along an edge is not a part.
+_SOLID_PART_FACTOR = 2
 
-def _ransac_affine(
-    src: NDArray[np.float32], dst: NDArray[np.float32], threshold: float
-) -> tuple[NDArray[np.float64] | None, NDArray[np.bool_]]:
-    """RANSAC affine ``(2, 3)`` mapping ``src`` to ``dst`` and its inlier mask."""
-    if len(src) < 6:
-        return None, np.zeros(len(src), bool)
-    model, inliers = cv2.estimateAffine2D(
-        src, dst, method=cv2.RANSAC, ransacReprojThreshold=threshold, maxIters=500, confidence=0.99
-    )
-    if model is None or inliers is None or not np.all(np.isfinite(model)):
-        return None, np.zeros(len(src), bool)
-    return np.asarray(model, np.float64), inliers.ravel().astype(bool)
+
+def _grid_samples(
+    flow: NDArray[np.float32], seg: NDArray[np.bool_], box: tuple[slice, slice], step: int
+) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+    """(N, 2) float32 points (u, v) of ``seg`` (in window ``box``) on the clustering's
+    lattice, and the same points moved by ``flow``."""
+    off = step // 2
+    r0, c0 = box[0].start, box[1].start
+    g0 = (off - r0) % step
+    g1 = (off - c0) % step
+    vs, us = np.nonzero(seg[g0::step, g1::step])
+    vs, us = vs * step + g0 + r0, us * step + g1 + c0
+    src = np.column_stack([us, vs]).astype(np.float32)
+    return src, src + flow[vs, us]
+
+
+def _cluster_motions(
+    src: NDArray[np.float32], dst: NDArray[np.float32], config: ClusterConfig
+) -> list[AffineMotion]:
+    """Up to ``max_motions`` affine motions of a cluster's samples, found one by one by
+    RANSAC on the samples that the motions so far leave unexplained."""
+    s2 = config.grid_step**2
+    motions: list[AffineMotion] = []
+    free = np.ones(len(src), bool)
+    while len(motions) < config.max_motions:
+        motion, inl = AffineMotion.fit_ransac(
+            src[free], dst[free], threshold_px=config.affine_inlier_px
+        )
+        if motion is None:
+            break
+        if motions:
+            # A further motion must be a solid part of the cluster (not a band of
+            # blended flow along an edge) and must differ from the motions found.
+            sel = src[free][inl]
+            gap = min(float(np.median(motion.gap_at(m, sel))) for m in motions)
+            solid = _SOLID_PART_FACTOR * config.min_segment_area
+            if inl.sum() * s2 < solid or gap < config.split_gap_px:
+                break
+        motions.append(motion)
+        idx = np.flatnonzero(free)
+        free[idx[inl]] = False
+        if free.sum() * s2 < config.min_segment_area or free.mean() <= config.split_fraction:
+            break
+    return motions
+
+
+def _best_motion(
+    flow: NDArray[np.float32],
+    seg: NDArray[np.bool_],
+    box: tuple[slice, slice],
+    motions: list[AffineMotion],
+    smooth_radius_px: int,
+) -> NDArray[np.uint8]:
+    """Per pixel of ``seg`` (window ``box``), 1 + the index of the motion that explains
+    its flow best, median-filtered; 0 off ``seg``."""
+    r0, c0 = box[0].start, box[1].start
+    ys, xs = np.nonzero(seg)
+    pts = np.column_stack([xs + c0, ys + r0])
+    f = flow[ys + r0, xs + c0].astype(np.float64)
+    res = np.stack([np.linalg.norm(m.flow_at(pts) - f, axis=1) for m in motions])
+    choice = np.zeros(seg.shape, np.uint8)
+    choice[ys, xs] = np.argmin(res, axis=0).astype(np.uint8) + 1
+    if smooth_radius_px > 0:
+        choice = np.asarray(cv2.medianBlur(choice, 2 * smooth_radius_px + 1), np.uint8)
+    return choice * seg
 
 
 def _split_by_affine(
@@ -697,63 +775,23 @@ def _split_by_affine(
     ``affine_inlier_px``); if more than ``split_fraction`` of the samples are outliers,
     a second motion is fitted to them, and so on up to ``max_motions``. Every pixel of
     the cluster then goes to the motion that explains its flow best (smoothed by a
-    median filter, so that the blended band splits at its middle), and each resulting
-    part of at least ``min_segment_area`` becomes a cluster of its own. A single body
-    whose flow is not affine (a rock rolling over) may be cut too; the loop merges such
-    parts again when their motions agree where they meet
-    (:func:`nudgeseg.perception.masks.merge_by_motion`).
+    median filter of radius ``split_smooth_radius_px``, so that the blended band splits
+    at its middle), and each resulting part of at least ``min_segment_area`` becomes a
+    cluster of its own. A single body whose flow is not affine (a rock rolling over)
+    may be cut too; the loop merges such parts again when their motions agree where
+    they meet (:func:`nudgeseg.perception.masks.merge_by_motion`).
     """
-    h, w = labels.shape
-    s = config.grid_step
-    off = s // 2
     out = np.zeros_like(labels)
     nxt = 1
-    boxes: list[tuple[slice, slice] | None] = ndi.find_objects(labels)  # type: ignore[assignment]
-    for k, box in enumerate(boxes, start=1):
-        if box is None:
-            continue
+    for k, box in segment_windows(labels):
         seg = labels[box] == k
-        r0, c0 = box[0].start, box[1].start
-        # Grid samples of the cluster, on the same lattice as the clustering.
-        g0 = (off - r0) % s
-        g1 = (off - c0) % s
-        vs, us = np.nonzero(seg[g0::s, g1::s])
-        vs, us = vs * s + g0 + r0, us * s + g1 + c0
-        src = np.column_stack([us, vs]).astype(np.float32)
-        dst = src + flow[vs, us]
-        models: list[NDArray[np.float64]] = []
-        free = np.ones(len(src), bool)
-        while len(models) < config.max_motions:
-            model, inl = _ransac_affine(src[free], dst[free], config.affine_inlier_px)
-            if model is None:
-                break
-            if models:
-                # A further motion must be a solid part of the cluster (not a band of
-                # blended flow along an edge) and must differ from the motions found.
-                sel = src[free][inl]
-                ph = np.column_stack([sel, np.ones(len(sel))])
-                gap = min(
-                    float(np.median(np.linalg.norm(ph @ (model - m).T, axis=1))) for m in models
-                )
-                if inl.sum() * s * s < 2 * config.min_segment_area or gap < config.split_gap_px:
-                    break
-            models.append(model)
-            idx = np.flatnonzero(free)
-            free[idx[inl]] = False
-            if free.sum() * s * s < config.min_segment_area or free.mean() <= config.split_fraction:
-                break
-        if len(models) <= 1:
+        motions = _cluster_motions(*_grid_samples(flow, seg, box, config.grid_step), config)
+        if len(motions) <= 1:
             out[box][seg] = nxt
             nxt += 1
             continue
-        ys, xs = np.nonzero(seg)
-        pts = np.column_stack([xs + c0, ys + r0, np.ones(len(xs))])
-        f = flow[ys + r0, xs + c0].astype(np.float64)
-        res = np.stack([np.linalg.norm(pts @ m.T - pts[:, :2] - f, axis=1) for m in models])
-        choice = np.zeros(seg.shape, np.uint8)
-        choice[ys, xs] = np.argmin(res, axis=0).astype(np.uint8) + 1
-        choice = np.asarray(cv2.medianBlur(choice, 5), np.uint8) * seg
-        for m in range(1, len(models) + 1):
+        choice = _best_motion(flow, seg, box, motions, config.split_smooth_radius_px)
+        for m in range(1, len(motions) + 1):
             n, comp = cv2.connectedComponents((choice == m).view(np.uint8), connectivity=8)
             for i in range(1, n):
                 part = comp == i
@@ -767,27 +805,60 @@ def _split_by_affine(
 
 
 def _affine_flow_fit(
-    flow: NDArray[np.float32], seg: NDArray[np.bool_], origin: tuple[int, int], step: int
-) -> NDArray[np.float64] | None:
-    """Robust affine motion ``(2, 3)`` (image coordinates) of a segment's flow, or None."""
+    flow: NDArray[np.float32],
+    seg: NDArray[np.bool_],
+    origin: tuple[int, int],
+    step: int,
+    threshold_px: float,
+) -> AffineMotion | None:
+    """Robust affine motion (image coordinates) of a segment's flow, or None.
+
+    Fitted to every ``step``-th pixel of ``seg`` (a window whose top-left pixel is
+    ``origin``, (row, col)), or to all of them where that gives too few samples.
+    """
     ys, xs = np.nonzero(seg[::step, ::step])
-    if ys.size >= 6:
+    if ys.size >= MIN_SAMPLES:
         ys, xs = ys * step, xs * step
     else:
         ys, xs = np.nonzero(seg)
-        if ys.size < 6:
-            return None
     ys = ys + origin[0]
     xs = xs + origin[1]
     src = np.stack([xs, ys], axis=1).astype(np.float32)
     dst = src + flow[ys, xs]
     # RANSAC, because the segment's rim carries flow smeared from its surroundings.
-    model, _ = cv2.estimateAffine2D(
-        src, dst, method=cv2.RANSAC, ransacReprojThreshold=1.0, maxIters=500, confidence=0.99
+    motion, _ = AffineMotion.fit_ransac(src, dst, threshold_px=threshold_px)
+    return motion
+
+
+def _warp_error(
+    ref: NDArray[np.uint8],
+    mov: NDArray[np.uint8],
+    motion: AffineMotion,
+    roi: tuple[slice, slice],
+) -> tuple[NDArray[np.uint8], NDArray[np.bool_]]:
+    """Per-pixel error ``|I_j(A x) - I_i(x)|`` of a motion on the window ``roi``, and
+    where ``A x`` lies inside frame j."""
+    h, w = ref.shape
+    y0, x0 = roi[0].start, roi[1].start
+    rh, rw = roi[0].stop - y0, roi[1].stop - x0
+    # warpAffine with WARP_INVERSE_MAP samples I_j at A_k x for ROI pixel x, so the
+    # ROI origin is folded into the translation.
+    model = motion.matrix()
+    roi_model = model.copy()
+    roi_model[:, 2] += model[:, :2] @ np.array([x0, y0], np.float64)
+    warped = cv2.warpAffine(
+        mov,
+        roi_model,
+        (rw, rh),
+        flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+        borderMode=cv2.BORDER_REPLICATE,
     )
-    if model is None or not np.all(np.isfinite(model)):
-        return None
-    return np.asarray(model, dtype=np.float64)
+    gx = np.arange(rw, dtype=np.float64)[None, :]
+    gy = np.arange(rh, dtype=np.float64)[:, None]
+    tx = roi_model[0, 0] * gx + roi_model[0, 1] * gy + roi_model[0, 2]
+    ty = roi_model[1, 0] * gx + roi_model[1, 1] * gy + roi_model[1, 2]
+    inside = (tx >= 0) & (tx <= w - 1) & (ty >= 0) & (ty <= h - 1)
+    return _abs_error(np.asarray(warped, dtype=np.uint8), ref[roi]), inside
 
 
 def _refine(
@@ -798,52 +869,29 @@ def _refine(
     background: tuple[NDArray[np.uint8], NDArray[np.float32]],
     config: ClusterConfig,
 ) -> NDArray[np.uint16]:
+    """:func:`refine_segments` without the checks, given the table's errors."""
     h, w = ref.shape
     err_bg, e_bg = background
-    band = config.refine_band_px
-    reach_kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * band + 1, 2 * band + 1))
+    reach_kernel = disk(config.refine_band_px)
     best_err = np.full((h, w), np.inf, np.float32)
     best_lab = np.zeros((h, w), np.uint16)
-    for k, box in enumerate(ndi.find_objects(labels), start=1):
-        if box is None:
-            continue
-        y0, y1 = max(box[0].start - band, 0), min(box[0].stop + band, h)
-        x0, x1 = max(box[1].start - band, 0), min(box[1].stop + band, w)
-        roi = np.s_[y0:y1, x0:x1]
+    for k, roi in segment_windows(labels, config.refine_band_px):
         seg = labels[roi] == k
-        model = _affine_flow_fit(flow, seg, (y0, x0), config.grid_step)
-        if model is None:
+        origin = (roi[0].start, roi[1].start)
+        motion = _affine_flow_fit(flow, seg, origin, config.grid_step, config.affine_inlier_px)
+        if motion is None:
             # Too small to fit a motion: keep clustering's verdict.
             better = seg & (best_err[roi] > 0)
             best_err[roi][better] = 0.0
             best_lab[roi][better] = k
             continue
-        # warpAffine with WARP_INVERSE_MAP samples I_j at A_k x for ROI pixel x, so the
-        # ROI origin is folded into the translation.
-        roi_model = model.copy()
-        roi_model[:, 2] += model[:, :2] @ np.array([x0, y0], np.float64)
-        rh, rw = y1 - y0, x1 - x0
-        warped = cv2.warpAffine(
-            mov,
-            roi_model,
-            (rw, rh),
-            flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-            borderMode=cv2.BORDER_REPLICATE,
-        )
-        err_k = _abs_error(np.asarray(warped, dtype=np.uint8), ref[roi])
-        e_k = _box(err_k, config.patch_px)
-        gx = np.arange(rw, dtype=np.float64)[None, :]
-        gy = np.arange(rh, dtype=np.float64)[:, None]
-        tx = roi_model[0, 0] * gx + roi_model[0, 1] * gy + roi_model[0, 2]
-        ty = roi_model[1, 0] * gx + roi_model[1, 1] * gy + roi_model[1, 2]
-        inside = (tx >= 0) & (tx <= w - 1) & (ty >= 0) & (ty <= h - 1)
+        err_k, inside = _warp_error(ref, mov, motion, roi)
+        e_k = _box(err_k, config.patch_radius_px)
         eb = e_bg[roi]
         evidence = _window_evidence(err_bg[roi], err_k, eb, e_k, config)
         untextured = seg & (np.maximum(eb, e_k) < config.texture_floor)
         reach = cv2.dilate(seg.view(np.uint8), reach_kernel).view(bool)
-        cand = _open((reach & inside & (evidence | untextured)).view(np.uint8), config.open_px)
-        if config.fill_holes:
-            cand = _fill_holes(cand)
+        cand = _open_and_fill((reach & inside & (evidence | untextured)).view(np.uint8), config)
         n, comp = cv2.connectedComponents(cand, connectivity=8)
         touching = np.zeros(n, bool)
         touching[comp[seg & (cand > 0)]] = True
@@ -897,7 +945,7 @@ def refine_segments(
     labels = check_labels("labels", labels, ref.shape)
     if background_flow is not None:
         background_flow = check_flow("background_flow", background_flow, ref.shape)
-    background = _background_error(ref, mov, background_flow, config.patch_px)
+    background = _background_error(ref, mov, background_flow, config.patch_radius_px)
     return _refine(ref, mov, flow, labels, background, config)
 
 
@@ -953,7 +1001,7 @@ def segment_motion(
         residual, homography = flow, np.eye(3)
     background_flow = None if residual is flow else flow - residual
     background = (
-        _background_error(ref, mov, background_flow, config.patch_px)
+        _background_error(ref, mov, background_flow, config.patch_radius_px)
         if config.halo_removal or config.refine_band_px > 0
         else None
     )
@@ -963,7 +1011,7 @@ def segment_motion(
         labels = _split_by_affine(residual, labels, config)
     if background is not None and config.refine_band_px > 0 and labels.any():
         labels = _refine(ref, mov, flow, labels, background, config)
-    if labels.any():
+    if config.split_disconnected and labels.any():
         labels = _split_disconnected(labels, config.min_segment_area)
     return MotionSegmentation(
         labels=labels, moving=moving, residual_flow=residual, homography=homography
