@@ -55,12 +55,25 @@ Two cases the algorithm does not spell out:
   objects in contact are routinely pushed together, so a common motion is weak evidence
   that they are one object, whereas a past *different* motion is strong evidence that
   they are two. The price is that an over-segmentation is never merged again.
+
+Two of these readings go beyond the algorithm as printed, and each has a switch in
+:class:`MaskConfig` (default on) that restores the printed version:
+
+- ``moved_with=False``: no part of a matched segment is kept with its cluster for having
+  moved with it; the whole uncovered part of the segment (the old-only part of the
+  symmetric difference) is split off, as if no flow were given.
+- ``divide_clusters=False``: a cluster is never divided. If it matches one or more
+  segments it "updates" the one it shares the most pixels with (largest
+  ``|ᵏH_j ∩ ᵏĤ_j|``, ties to the lower label), i.e. that segment's new mask is the
+  whole cluster; every other segment the cluster overlaps keeps what the cluster does not
+  claim, as an unmatched segment does. Several clusters matching one segment still each
+  become a segment (the largest updates it, the others are split off).
 """
 
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -70,7 +83,15 @@ from numpy.typing import NDArray
 from scipy import ndimage
 from scipy.optimize import linear_sum_assignment
 
+from nudgeseg.perception.affine import MIN_SAMPLES, AffineMotion
 from nudgeseg.perception.checks import check_flow, check_labels, check_mask
+from nudgeseg.perception.morphology import (
+    bounding_box,
+    disk,
+    holes,
+    open_mask,
+    segment_windows,
+)
 
 __all__ = [
     "MaskConfig",
@@ -92,6 +113,8 @@ __all__ = [
 ]
 
 Action = Literal["created", "updated", "split", "kept"]
+#: A cluster's part in Algorithm 1: (mask, propagated label it updates or 0, cluster label).
+_Piece = tuple[NDArray[np.bool_], int, int]
 
 
 @dataclass(frozen=True)
@@ -121,8 +144,16 @@ class MaskConfig:
     distinct_gap_rel: float = 0.15  # -> the two moved apart (never merged again)
     adjacency_px: int = 3  # segments closer than this are neighbours, px
     # Shape regularisation of every refined segment, :func:`regularize` (not in the paper).
+    regularize: bool = True  # False: regularize() returns its input (as in the paper)
     fill_holes: bool = True  # fill the holes of a segment that no other segment occupies
     smooth_radius_px: int = 2  # opening that removes spurs and speckle from a segment, px
+    # Additions to Algorithm 1 (not in the paper; see the module docstring).
+    # Uncovered parts of a matched segment that moved with its cluster (affine test) stay
+    # with it; False: every uncovered part is split off, as printed.
+    moved_with: bool = True
+    # A cluster matching several segments (or covering a solid part of another) is
+    # divided among them; False: it updates the one it overlaps most, as printed.
+    divide_clusters: bool = True
 
     def __post_init__(self) -> None:
         if not 0.0 < self.tau_h < 1.0:
@@ -209,7 +240,7 @@ def _splat_sources(
     follows the number of sources, not the image size.
     """
     h, w = sources.shape
-    box = _bounding_box(sources, margin=0)
+    box = bounding_box(sources)
     if box is None:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
     vs, us = np.nonzero(sources[box])
@@ -237,11 +268,6 @@ def _splat_sources(
     hit = np.flatnonzero(best >= 0)
     targets = (hit // bw + v0) * w + (hit % bw + u0)
     return targets, best[hit] % n
-
-
-def _disk(radius: int) -> NDArray[np.uint8]:
-    size = (2 * radius + 1, 2 * radius + 1)
-    return np.asarray(cv2.getStructuringElement(cv2.MORPH_ELLIPSE, size), dtype=np.uint8)
 
 
 def warp_labels(
@@ -274,29 +300,6 @@ def warp_labels(
     return _warp_labels(labels, flow, close_radius_px)
 
 
-def _segment_windows(
-    labels: NDArray[np.uint16], pad: int, area: tuple[slice, slice] | None = None
-) -> Iterator[tuple[int, tuple[slice, slice]]]:
-    """Each segment ``k`` of ``labels`` with its bounding box grown by ``pad`` pixels and
-    clipped to the image. ``area`` (a box holding every segment) only narrows the search.
-    The boxes are found before the first is yielded, so callers may edit ``labels``."""
-    h, w = labels.shape
-    r, c = (area[0].start, area[1].start) if area is not None else (0, 0)
-    boxes: list[tuple[slice, slice] | None] = ndimage.find_objects(  # type: ignore[assignment]
-        labels[area] if area is not None else labels
-    )
-    for k, box in enumerate(boxes, start=1):
-        if box is None:
-            continue
-        yield (
-            k,
-            (
-                slice(max(box[0].start + r - pad, 0), min(box[0].stop + r + pad, h)),
-                slice(max(box[1].start + c - pad, 0), min(box[1].stop + c + pad, w)),
-            ),
-        )
-
-
 def _warp_labels(
     labels: NDArray[np.uint16], flow: NDArray[np.floating], close_radius_px: int
 ) -> NDArray[np.uint16]:
@@ -305,14 +308,14 @@ def _warp_labels(
     h, w = labels.shape
     out = np.zeros((h, w), np.uint16)
     out.ravel()[tgt] = labels.ravel()[src]
-    area = _bounding_box(out > 0, margin=close_radius_px + 1)
+    area = bounding_box(out > 0, margin_px=close_radius_px + 1)
     if close_radius_px > 0 and area is not None:
         # A disk (a cross at radius 1) rather than a square: a square also fills the
         # concave corner between two touching objects, and on the fake pile of the tests
         # that lowered the mean IoU (0.845 against 0.875 over 30 scenes). The price is
         # that a one-pixel gap in a segment's outermost row stays open.
-        kernel = _disk(close_radius_px)
-        for k, box in _segment_windows(out, close_radius_px + 1, area):
+        kernel = disk(close_radius_px)
+        for k, box in segment_windows(out, close_radius_px + 1, area):
             win = out[box]
             closed = cv2.morphologyEx((win == k).astype(np.uint8), cv2.MORPH_CLOSE, kernel)
             win[(closed > 0) & (win == 0)] = k
@@ -382,6 +385,21 @@ def _intersections(a: NDArray[np.uint16], b: NDArray[np.uint16]) -> dict[tuple[i
     return {(int(c // 65536), int(c % 65536)): int(n) for c, n in zip(ids, counts, strict=True)}
 
 
+def _pair_matrix(
+    a: NDArray[np.uint16], b: NDArray[np.uint16], score: Callable[[int, int, int], float]
+) -> tuple[NDArray[np.float64], list[int], list[int]]:
+    """``score(|A ∩ B|, |A|, |B|)`` of every segment of ``a`` with every one of ``b``
+    (0 where they do not intersect), and the label values of the rows and columns."""
+    area_a, area_b = _areas(a), _areas(b)
+    la, lb = sorted(area_a), sorted(area_b)
+    ia = {k: i for i, k in enumerate(la)}
+    ib = {k: i for i, k in enumerate(lb)}
+    out = np.zeros((len(la), len(lb)))
+    for (ka, kb), n in _intersections(a, b).items():
+        out[ia[ka], ib[kb]] = score(n, area_a[ka], area_b[kb])
+    return out, la, lb
+
+
 def overlap_matrix(
     a: NDArray[np.integer], b: NDArray[np.integer]
 ) -> tuple[NDArray[np.float64], list[int], list[int]]:
@@ -394,14 +412,7 @@ def overlap_matrix(
     """
     a = check_labels("a", a)
     b = check_labels("b", b, shape=a.shape)
-    area_a, area_b = _areas(a), _areas(b)
-    la, lb = sorted(area_a), sorted(area_b)
-    ia = {k: i for i, k in enumerate(la)}
-    ib = {k: i for i, k in enumerate(lb)}
-    out = np.zeros((len(la), len(lb)))
-    for (ka, kb), n in _intersections(a, b).items():
-        out[ia[ka], ib[kb]] = n / min(area_a[ka], area_b[kb])
-    return out, la, lb
+    return _pair_matrix(a, b, lambda n, area_a, area_b: n / min(area_a, area_b))
 
 
 def iou_matrix(
@@ -416,14 +427,7 @@ def iou_matrix(
     """
     a = check_labels("labels_a", a)
     b = check_labels("labels_b", b, shape=a.shape)
-    area_a, area_b = _areas(a), _areas(b)
-    la, lb = sorted(area_a), sorted(area_b)
-    ia = {k: i for i, k in enumerate(la)}
-    ib = {k: i for i, k in enumerate(lb)}
-    out = np.zeros((len(la), len(lb)))
-    for (ka, kb), n in _intersections(a, b).items():
-        out[ia[ka], ib[kb]] = n / (area_a[ka] + area_b[kb] - n)
-    return out, la, lb
+    return _pair_matrix(a, b, lambda n, area_a, area_b: n / (area_a + area_b - n))
 
 
 def mean_iou(labels_a: NDArray[np.integer], labels_b: NDArray[np.integer]) -> float:
@@ -466,9 +470,7 @@ def relabel_sequential(labels: NDArray[np.integer]) -> NDArray[np.uint16]:
 
 def _pieces(mask: NDArray[np.bool_], *, min_area: int, open_radius: int) -> list[NDArray[np.bool_]]:
     """Connected components of ``mask`` after an opening, each of at least ``min_area``."""
-    m = mask.astype(np.uint8)
-    if open_radius > 0:
-        m = np.asarray(cv2.morphologyEx(m, cv2.MORPH_OPEN, _disk(open_radius)), dtype=np.uint8)
+    m = open_mask(mask.astype(np.uint8), open_radius)
     n, comp = cv2.connectedComponents(m, connectivity=8)
     out = []
     for i in range(1, n):
@@ -478,34 +480,15 @@ def _pieces(mask: NDArray[np.bool_], *, min_area: int, open_radius: int) -> list
     return out
 
 
-def _median_flow(
-    flow: NDArray[np.float32], valid: NDArray[np.bool_] | None, mask: NDArray[np.bool_]
-) -> NDArray[np.float64] | None:
-    """Median (dx, dy) of the valid flow vectors in ``mask``, or None if there are none."""
-    sel = mask if valid is None else mask & valid
-    if not sel.any():
-        return None
-    return np.median(flow[sel].astype(np.float64), axis=0)
-
-
 def _piece_motion(
     mask: NDArray[np.bool_], flow: NDArray[np.floating], valid: NDArray[np.bool_] | None
 ) -> _SegmentMotion | None:
     """Affine motion of the valid flow in ``mask`` (every second pixel), or None."""
-    boxes = ndimage.find_objects(mask.astype(np.uint8))
-    if not boxes or boxes[0] is None:
+    box = bounding_box(mask)
+    if box is None:
         return None
-    box = boxes[0]
     sel = mask[box].copy() if valid is None else mask[box] & valid[box]
-    sel[1::2, :] = False
-    sel[:, 1::2] = False
-    vs, us = np.nonzero(sel)
-    if vs.size < 6:
-        return None
-    pts = np.column_stack([us + box[1].start, vs + box[0].start]).astype(np.float64)
-    f = np.asarray(flow[box][vs, us], dtype=np.float64)
-    model, origin = _fit_affine_flow(pts, f)
-    return _SegmentMotion(pts, f, model, origin, float(np.median(np.hypot(f[:, 0], f[:, 1]))))
+    return _sampled_motion(sel, box, flow, MIN_SAMPLES)
 
 
 def refine_hypothesis(
@@ -547,7 +530,7 @@ def refine_hypothesis(
     # Everything happens where the segments and clusters are: work on their bounding
     # box (all the mask operations below cost the area they run on).
     out = np.zeros(prop.shape, dtype=np.uint16)
-    box = _bounding_box((prop > 0) | (clus > 0), margin=config.open_radius_px + 2)
+    box = bounding_box((prop > 0) | (clus > 0), margin_px=config.open_radius_px + 2)
     if box is None:
         return Refinement(labels=out, events=())
     labels, events = _refine_in_box(
@@ -560,19 +543,6 @@ def refine_hypothesis(
     )
     out[box] = labels
     return Refinement(labels=out, events=events)
-
-
-def _bounding_box(mask: NDArray[np.bool_], *, margin: int) -> tuple[slice, slice] | None:
-    """Slices of the bounding box of ``mask`` grown by ``margin`` (clipped), or None."""
-    rows = np.flatnonzero(mask.any(axis=1))
-    if rows.size == 0:
-        return None
-    cols = np.flatnonzero(mask.any(axis=0))
-    h, w = mask.shape
-    return (
-        slice(max(int(rows[0]) - margin, 0), min(int(rows[-1]) + margin + 1, h)),
-        slice(max(int(cols[0]) - margin, 0), min(int(cols[-1]) + margin + 1, w)),
-    )
 
 
 def _refine_in_box(
@@ -594,95 +564,155 @@ def _refine_in_box(
     for (c, p), n in inter.items():
         if c in clus_area and n / min(clus_area[c], prop_area[p]) > cfg.tau_h:
             matches[c].append(p)
-
-    # A piece is [mask, parent propagated label or 0, source cluster label].
-    pieces: list[tuple[NDArray[np.bool_], int, int]] = []
+    pieces: list[_Piece] = []
     for c in sorted(clus_area):
-        cmask = clus == c
-        ps = sorted(matches[c])
-        # Unmatched segments of which the cluster covers a solid part (min_area_px after
-        # an opening, so a rim or a sliver does not count) keep that part: the cluster
-        # moving them together is no evidence that they are one object.
-        solid = [
-            q
-            for (cc, q), n in inter.items()
-            if cc == c
-            and q not in ps
-            and n >= cfg.min_area_px
-            and _pieces(
-                cmask & (prop == q), min_area=cfg.min_area_px, open_radius=cfg.open_radius_px
-            )
-        ]
-        owners = ps + sorted(solid) if ps else []
-        if len(owners) <= 1:
-            # One match: "update masks"; none: "create new H".
-            pieces.append((cmask, ps[0] if ps else 0, c))
-            continue
-        # Several owners: divide the cluster among them, each pixel to the segment it lies
-        # in, cluster pixels on no owner to the nearest one.
-        seeds = np.where(np.isin(prop, owners), prop, 0)
-        _, (iv, iu) = ndimage.distance_transform_edt(seeds == 0, return_indices=True)
-        owner = seeds[iv, iu]
-        for p in owners:
-            part = cmask & (owner == p)
-            if part.any():
-                pieces.append((part, p, c))
+        pieces += _cluster_pieces(c, clus == c, sorted(matches[c]), prop, inter, cfg)
+    if not cfg.moved_with:
+        flow = None
+    extra = _uncovered(prop, pieces, claimed, sorted(prop_area), cfg, flow, flow_valid)
+    return _paint(_entries(pieces, extra), prop.shape, cfg.min_area_px, step)
 
-    # Uncovered parts of matched segments, Ĥ \ H: those that moved with one of the
-    # segment's clusters join it (H ∪ Ĥ), and so do those whose flow is too unreliable
-    # to tell (no evidence against the segment's memory); the rest is the old-only
-    # part of the symmetric difference and is split off.
+
+def _cluster_pieces(
+    c: int,
+    cmask: NDArray[np.bool_],
+    ps: list[int],
+    prop: NDArray[np.uint16],
+    inter: dict[tuple[int, int], int],
+    cfg: MaskConfig,
+) -> list[_Piece]:
+    """The pieces of cluster ``c`` (mask ``cmask``) and the segments they update, given
+    the segments ``ps`` it matches: one piece, or one per owner if it is divided."""
+    if not ps:
+        return [(cmask, 0, c)]  # "create new H"
+    if not cfg.divide_clusters:
+        # As printed: the cluster updates the segment it shares the most pixels with.
+        return [(cmask, max(ps, key=lambda p: (inter[(c, p)], -p)), c)]
+    # Unmatched segments of which the cluster covers a solid part (min_area_px after
+    # an opening, so a rim or a sliver does not count) keep that part: the cluster
+    # moving them together is no evidence that they are one object.
+    solid = [
+        q
+        for (cc, q), n in inter.items()
+        if cc == c
+        and q not in ps
+        and n >= cfg.min_area_px
+        and _pieces(cmask & (prop == q), min_area=cfg.min_area_px, open_radius=cfg.open_radius_px)
+    ]
+    owners = ps + sorted(solid)
+    if len(owners) <= 1:
+        return [(cmask, ps[0], c)]  # "update masks"
+    # Several owners: divide the cluster among them, each pixel to the segment it lies
+    # in, cluster pixels on no owner to the nearest one.
+    seeds = np.where(np.isin(prop, owners), prop, 0)
+    _, (iv, iu) = ndimage.distance_transform_edt(seeds == 0, return_indices=True)
+    owner = seeds[iv, iu]
+    out = []
+    for p in owners:
+        part = cmask & (owner == p)
+        if part.any():
+            out.append((part, p, c))
+    return out
+
+
+def _uncovered(
+    prop: NDArray[np.uint16],
+    pieces: list[_Piece],
+    claimed: NDArray[np.bool_],
+    segments: list[int],
+    cfg: MaskConfig,
+    flow: NDArray[np.floating] | None,
+    flow_valid: NDArray[np.bool_] | None,
+) -> list[tuple[NDArray[np.bool_], int, Action]]:
+    """Uncovered parts of matched segments, Ĥ \\ H: those that moved with one of the
+    segment's clusters join its piece in place (H ∪ Ĥ), and so do those whose flow is too
+    unreliable to tell (no evidence against the segment's memory); the rest is the
+    old-only part of the symmetric difference and is split off. Segments no cluster
+    matched are kept, minus what clusters now claim. Without ``flow``, no part moved
+    with a cluster."""
     matched_parents = {p for _, p, _ in pieces if p}
     extra: list[tuple[NDArray[np.bool_], int, Action]] = []
     for p in sorted(matched_parents):
-        own = [q for q in pieces if q[1] == p]
         rest = (prop == p) & ~claimed
         if flow is not None:
-            models = [_piece_motion(q[0], flow, flow_valid) for q in own]
-            main = int(np.argmax([np.count_nonzero(q[0]) for q in own]))
-            n, comp, stats, _ = cv2.connectedComponentsWithStats(
-                rest.astype(np.uint8), connectivity=8
-            )
-            for i in range(1, n):
-                x, y, bw, bh = (int(v) for v in stats[i, :4])
-                box = (slice(y, y + bh), slice(x, x + bw))
-                part_box = comp[box] == i
-                sel = part_box if flow_valid is None else part_box & flow_valid[box]
-                vs, us = np.nonzero(sel)
-                part = np.zeros_like(rest)
-                part[box] = part_box
-                if vs.size < cfg.min_motion_samples:
-                    own[main][0][part] = True
-                    rest &= ~part
-                    continue
-                pts = np.column_stack([us + x, vs + y]).astype(np.float64)
-                f = flow[box][vs, us].astype(np.float64)
-                best, best_gap = -1, np.inf
-                for qi, mq in enumerate(models):
-                    if mq is None:
-                        continue
-                    # The cluster's own (affine) motion, carried to the part: a part of
-                    # a rotating object moves differently from the cluster's median but
-                    # as its motion predicts.
-                    gap = float(np.median(np.linalg.norm(_predict(mq, pts) - f, axis=1)))
-                    tol = cfg.same_motion_px + cfg.same_motion_rel * mq.speed
-                    if gap <= tol and gap < best_gap:
-                        best, best_gap = qi, gap
-                if best >= 0:
-                    own[best][0][part] = True
-                    rest &= ~part
+            own = [q[0] for q in pieces if q[1] == p]
+            _join_moved_with(rest, own, flow, flow_valid, cfg)
         for piece in _pieces(rest, min_area=cfg.min_area_px, open_radius=cfg.open_radius_px):
             extra.append((piece, p, "split"))
     # Propagated segments no cluster matched: memory, minus what clusters now claim.
-    for p in sorted(set(prop_area) - matched_parents):
+    for p in segments:
+        if p in matched_parents:
+            continue
         kept = (prop == p) & ~claimed
         if np.count_nonzero(kept) >= cfg.min_area_px:
             extra.append((kept, p, "kept"))
+    return extra
 
-    # Identity: per parent, the largest cluster piece inherits it ("updated"); the other
-    # cluster pieces of that parent are "split" off it.
+
+def _join_moved_with(
+    rest: NDArray[np.bool_],
+    own: list[NDArray[np.bool_]],
+    flow: NDArray[np.floating],
+    flow_valid: NDArray[np.bool_] | None,
+    cfg: MaskConfig,
+) -> None:
+    """Move each connected part of ``rest`` that moved with one of the masks ``own`` (or
+    whose flow is unreliable: to the largest) from ``rest`` into that mask, in place."""
+    motions = [_piece_motion(m, flow, flow_valid) for m in own]
+    main = int(np.argmax([np.count_nonzero(m) for m in own]))
+    n, comp, stats, _ = cv2.connectedComponentsWithStats(rest.astype(np.uint8), connectivity=8)
+    for i in range(1, n):
+        x, y, bw, bh = (int(v) for v in stats[i, :4])
+        box = (slice(y, y + bh), slice(x, x + bw))
+        part_box = comp[box] == i
+        sel = part_box if flow_valid is None else part_box & flow_valid[box]
+        vs, us = np.nonzero(sel)
+        part = np.zeros_like(rest)
+        part[box] = part_box
+        if vs.size < cfg.min_motion_samples:
+            own[main][part] = True
+            rest &= ~part
+            continue
+        pts = np.column_stack([us + x, vs + y]).astype(np.float64)
+        f = flow[box][vs, us].astype(np.float64)
+        best = _moved_with(motions, pts, f, cfg)
+        if best >= 0:
+            own[best][part] = True
+            rest &= ~part
+
+
+def _moved_with(
+    motions: list[_SegmentMotion | None],
+    pts: NDArray[np.float64],
+    f: NDArray[np.float64],
+    cfg: MaskConfig,
+) -> int:
+    """Index of the motion that predicts the flow ``f`` at ``pts`` best within the
+    ``same_motion_*`` tolerance, or -1."""
+    best, best_gap = -1, np.inf
+    for qi, mq in enumerate(motions):
+        if mq is None:
+            continue
+        # The cluster's own (affine) motion, carried to the part: a part of a rotating
+        # object moves differently from the cluster's median but as its motion predicts.
+        gap = float(np.median(np.linalg.norm(mq.motion.flow_at(pts) - f, axis=1)))
+        tol = cfg.same_motion_px + cfg.same_motion_rel * mq.speed
+        if gap <= tol and gap < best_gap:
+            best, best_gap = qi, gap
+    return best
+
+
+def _entries(
+    pieces: list[_Piece], extra: list[tuple[NDArray[np.bool_], int, Action]]
+) -> list[tuple[NDArray[np.bool_], Action, int, int]]:
+    """``(mask, action, parent, cluster)`` of every segment-to-be, in label order.
+
+    Per parent, the largest cluster piece inherits it ("updated"); the other cluster
+    pieces of that parent are "split" off it. Inherited segments come first in their
+    parent's order, so colours stay put across steps.
+    """
     entries: list[tuple[NDArray[np.bool_], Action, int, int]] = []
-    by_parent: dict[int, list[tuple[NDArray[np.bool_], int, int]]] = {}
+    by_parent: dict[int, list[_Piece]] = {}
     for q in pieces:
         by_parent.setdefault(q[1], []).append(q)
     for p, qs in by_parent.items():
@@ -693,16 +723,25 @@ def _refine_in_box(
         entries.append((qs[0][0], "updated", p, qs[0][2]))
         entries.extend((m, "split", p, c) for m, _, c in qs[1:])
     entries.extend((m, a, p, 0) for m, p, a in extra)
-
-    # Inherited segments first in their parent's order, so colours stay put across steps.
     rank = {"updated": 0, "kept": 0, "split": 1, "created": 2}
     entries.sort(key=lambda e: (rank[e[1]], e[2] if rank[e[1]] < 2 else 0))
-    out = np.zeros(prop.shape, dtype=np.uint16)
+    return entries
+
+
+def _paint(
+    entries: list[tuple[NDArray[np.bool_], Action, int, int]],
+    shape: tuple[int, ...],
+    min_area: int,
+    step: int,
+) -> tuple[NDArray[np.uint16], tuple[SegmentEvent, ...]]:
+    """Labels 1..K of the entries in order, each on the pixels no earlier one took,
+    entries left with less than ``min_area`` dropped; and their events."""
+    out = np.zeros(shape, dtype=np.uint16)
     events: list[SegmentEvent] = []
     for mask, action, parent, cluster in entries:
         free = mask & (out == 0)
         area = int(np.count_nonzero(free))
-        if area < cfg.min_area_px:
+        if area < min_area:
             continue
         label = len(events) + 1
         out[free] = label
@@ -806,29 +845,27 @@ def _combine(histories: list[tuple[int, ...]]) -> tuple[int, ...]:
 
 @dataclass(frozen=True)
 class _SegmentMotion:
-    """Flow samples of one segment's interior and the affine motion that fits them."""
+    """The affine motion of one segment's flow samples, and how fast they moved."""
 
-    points: NDArray[np.float64]  # (N, 2) (u, v) pixels
-    flow: NDArray[np.float64]  # (N, 2) (dx, dy) pixels
-    model: NDArray[np.float64]  # (3, 2) affine: flow = [u - u0, v - v0, 1] @ model
-    origin: NDArray[np.float64]  # (2,) (u0, v0) centring of the fit
-    speed: float  # median flow magnitude, pixels
+    motion: AffineMotion  # least-squares fit to the samples
+    speed: float  # median flow magnitude of the samples, pixels
 
 
-def _fit_affine_flow(
-    points: NDArray[np.float64], flow: NDArray[np.float64]
-) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Least-squares affine flow model with one trimming pass; returns (model, origin)."""
-    origin = points.mean(axis=0)
-    x = np.column_stack([points - origin, np.ones(len(points))])
-    model = np.linalg.lstsq(x, flow, rcond=None)[0]
-    # One pass of trimming: the rims of a segment carry flow smeared from its
-    # neighbours, which a plain least-squares fit would follow.
-    r = np.linalg.norm(x @ model - flow, axis=1)
-    keep = r <= max(2.5 * float(np.median(r)), 0.5)
-    if np.count_nonzero(keep) >= 6:
-        model = np.linalg.lstsq(x[keep], flow[keep], rcond=None)[0]
-    return np.asarray(model, np.float64), origin
+def _sampled_motion(
+    sel: NDArray[np.bool_], box: tuple[slice, slice], flow: NDArray[np.floating], min_samples: int
+) -> _SegmentMotion | None:
+    """The motion of the flow at every second pixel of ``sel`` (a fresh (h, w) bool array
+    over the window ``box``, which this overwrites), or None with fewer than
+    ``min_samples`` of them."""
+    # Every second pixel: neighbouring flow vectors are nearly identical anyway.
+    sel[1::2, :] = False
+    sel[:, 1::2] = False
+    vs, us = np.nonzero(sel)
+    if vs.size < min_samples:
+        return None
+    f = np.asarray(flow[box][vs, us], dtype=np.float64)
+    pts = np.column_stack([us + box[1].start, vs + box[0].start]).astype(np.float64)
+    return _SegmentMotion(AffineMotion.fit(pts, f), float(np.median(np.hypot(f[:, 0], f[:, 1]))))
 
 
 def _segment_motions(
@@ -837,29 +874,19 @@ def _segment_motions(
     valid: NDArray[np.bool_] | None,
     cfg: MaskConfig,
 ) -> dict[int, _SegmentMotion]:
-    """Interior flow samples and affine motion of every segment with enough of them."""
+    """Affine motion of every segment's interior with enough flow samples."""
     out: dict[int, _SegmentMotion] = {}
-    kernel = _disk(cfg.motion_erode_px) if cfg.motion_erode_px > 0 else None
-    boxes: list[tuple[slice, slice] | None] = ndimage.find_objects(labels)  # type: ignore[assignment]
-    for k, box in enumerate(boxes, start=1):
-        if box is None:
-            continue
+    kernel = disk(cfg.motion_erode_px) if cfg.motion_erode_px > 0 else None
+    for k, box in segment_windows(labels):
         seg = (labels[box] == k).astype(np.uint8)
         if kernel is not None:
             seg = np.asarray(cv2.erode(seg, kernel, borderType=cv2.BORDER_CONSTANT, borderValue=0))
         inner = seg > 0
         if valid is not None:
             inner &= valid[box]
-        # Every second pixel: neighbouring flow vectors are nearly identical anyway.
-        inner[1::2, :] = False
-        inner[:, 1::2] = False
-        vs, us = np.nonzero(inner)
-        if vs.size < cfg.min_motion_samples:
-            continue
-        f = flow[box][vs, us].astype(np.float64)
-        pts = np.column_stack([us + box[1].start, vs + box[0].start]).astype(np.float64)
-        model, origin = _fit_affine_flow(pts, f)
-        out[k] = _SegmentMotion(pts, f, model, origin, float(np.median(np.hypot(f[:, 0], f[:, 1]))))
+        m = _sampled_motion(inner, box, flow, cfg.min_motion_samples)
+        if m is not None:
+            out[k] = m
     return out
 
 
@@ -868,9 +895,9 @@ def _contacts(
 ) -> dict[tuple[int, int], NDArray[np.float64]]:
     """Where neighbouring segments touch: for each pair (a < b), the (u, v) pixels of
     either segment within ``reach_px`` of the other, (N, 2) float64."""
-    kernel = _disk(max(reach_px, 1))
+    kernel = disk(max(reach_px, 1))
     found: dict[tuple[int, int], list[NDArray[np.float64]]] = {}
-    for k, box in _segment_windows(labels, reach_px):
+    for k, box in segment_windows(labels, reach_px):
         r0, c0 = box[0].start, box[1].start
         win = labels[box]
         grown = cv2.dilate((win == k).astype(np.uint8), kernel) > 0
@@ -885,11 +912,6 @@ def _contacts(
             key = (min(k, int(q)), max(k, int(q)))
             found.setdefault(key, []).append(pts)
     return {key: np.concatenate(v) for key, v in found.items()}
-
-
-def _predict(m: _SegmentMotion, points: NDArray[np.float64]) -> NDArray[np.float64]:
-    x = np.column_stack([points - m.origin, np.ones(len(points))])
-    return np.asarray(x @ m.model, np.float64)
 
 
 def merge_by_motion(
@@ -946,14 +968,27 @@ def merge_by_motion(
     flow = check_flow("flow", flow, shape=labels.shape)
     if flow_valid is not None:
         flow_valid = check_mask("flow_valid", flow_valid, shape=labels.shape)
-    cfg = config
     ev = (evidence or MotionEvidence()).carried(refinement.events)
-    if not cfg.merge:
+    if not config.merge:
         return refinement, ev
-    motions = _segment_motions(labels, flow, flow_valid, cfg)
-    # This nudge's entry of every history: moved, stayed, or unknown in between (and
-    # where the segment's interior has too little reliable flow).
-    for e in refinement.events:
+    motions = _segment_motions(labels, flow, flow_valid, config)
+    _record_nudge(ev, refinement.events, motions, config)
+    candidates = _merge_candidates(labels, motions, ev, refinement.events, config)
+    members = _merge_groups(refinement.events, candidates, ev)
+    if len(members) == len(refinement.events):
+        return refinement, ev
+    return _merged(refinement, labels, members, ev)
+
+
+def _record_nudge(
+    ev: MotionEvidence,
+    events: tuple[SegmentEvent, ...],
+    motions: dict[int, _SegmentMotion],
+    cfg: MaskConfig,
+) -> None:
+    """Append this nudge's entry to every history in ``ev``: moved, stayed, or unknown in
+    between (and where the segment's interior has too little reliable flow)."""
+    for e in events:
         m = motions.get(e.label)
         state = -1
         if m is not None and m.speed >= cfg.moved_px:
@@ -962,8 +997,19 @@ def merge_by_motion(
             state = 0
         ev.history[e.label] = ev.history.get(e.label, (-1,) * ev.n_nudges) + (state,)
     ev.n_nudges += 1
+
+
+def _merge_candidates(
+    labels: NDArray[np.uint16],
+    motions: dict[int, _SegmentMotion],
+    ev: MotionEvidence,
+    events: tuple[SegmentEvent, ...],
+    cfg: MaskConfig,
+) -> list[tuple[float, int, int]]:
+    """``(gap, a, b)`` of the neighbouring pairs that moved as one body in this nudge;
+    pairs that moved apart are added to ``ev.distinct``."""
     candidates: list[tuple[float, int, int]] = []
-    actions = {e.label: e.action for e in refinement.events}
+    actions = {e.label: e.action for e in events}
 
     def fresh(k: int) -> bool:
         return actions.get(k) in ("created", "split")
@@ -976,7 +1022,7 @@ def merge_by_motion(
         # has none (both models agree where the parts meet); two bodies that moved
         # differently do. Each model is extrapolated only from its interior to its own
         # edge, so this is robust to the smeared flow at the edge itself.
-        gap = float(np.median(np.linalg.norm(_predict(ma, touch) - _predict(mb, touch), axis=1)))
+        gap = float(np.median(ma.motion.gap_at(mb.motion, touch)))
         tol = cfg.distinct_gap_px + cfg.distinct_gap_rel * max(ma.speed, mb.speed)
         if gap > tol:
             ev.distinct.add((a, b))
@@ -986,9 +1032,15 @@ def merge_by_motion(
             and (not cfg.merge_new_only or fresh(a) or fresh(b))
         ):
             candidates.append((gap, a, b))
+    return candidates
 
-    # Union-find over the candidates, best first, never joining groups seen apart.
-    parent = {e.label: e.label for e in refinement.events}
+
+def _merge_groups(
+    events: tuple[SegmentEvent, ...], candidates: list[tuple[float, int, int]], ev: MotionEvidence
+) -> dict[int, set[int]]:
+    """Union-find over the candidates, best first, never joining groups seen apart;
+    returns the groups by their smallest label."""
+    parent = {e.label: e.label for e in events}
 
     def root(x: int) -> int:
         while parent[x] != x:
@@ -1006,9 +1058,16 @@ def merge_by_motion(
         keep, gone = min(ra, rb), max(ra, rb)
         parent[gone] = keep
         members[keep] |= members.pop(gone)
-    if len(members) == len(refinement.events):
-        return refinement, ev
+    return members
 
+
+def _merged(
+    refinement: Refinement,
+    labels: NDArray[np.uint16],
+    members: dict[int, set[int]],
+    ev: MotionEvidence,
+) -> tuple[Refinement, MotionEvidence]:
+    """The refinement with each group of ``members`` one segment, and its evidence."""
     by_label = {e.label: e for e in refinement.events}
     lut = np.zeros(int(labels.max()) + 1, np.uint16)
     events: list[SegmentEvent] = []
@@ -1043,15 +1102,6 @@ def merge_by_motion(
 # --------------------------------------------------------------- shape regularisation
 
 
-def _holes(mask: NDArray[np.bool_]) -> NDArray[np.bool_]:
-    """Pixels of ``mask``'s holes: background not connected to the crop's border."""
-    h, w = mask.shape
-    padded = np.zeros((h + 2, w + 2), np.uint8)
-    padded[1:-1, 1:-1] = mask
-    cv2.floodFill(padded, None, (0, 0), 2)
-    return padded[1:-1, 1:-1] == 0
-
-
 def regularize(refinement: Refinement, *, config: MaskConfig = MaskConfig()) -> Refinement:
     """Fill each segment's holes and open it, so that masks do not fray over nudges.
 
@@ -1073,18 +1123,19 @@ def regularize(refinement: Refinement, *, config: MaskConfig = MaskConfig()) -> 
     The regularised :class:`Refinement`, labels renumbered 1..K in the same order.
     """
     labels = check_labels("refinement.labels", refinement.labels)
-    if not (config.fill_holes or config.smooth_radius_px > 0) or not labels.any():
+    active = config.fill_holes or config.smooth_radius_px > 0
+    if not config.regularize or not active or not labels.any():
         return refinement
+    # One pixel beyond the opening's reach, so that the window's border is background.
     pad = max(config.smooth_radius_px, 1) + 1
-    kernel = _disk(config.smooth_radius_px) if config.smooth_radius_px > 0 else None
     out = np.zeros_like(labels)
-    for k, box in _segment_windows(labels, pad):
+    for k, box in segment_windows(labels, pad):
         win = labels[box]
         seg = win == k
         if config.fill_holes:
-            seg = seg | (_holes(seg) & (win == 0))
-        if kernel is not None:
-            seg = cv2.morphologyEx(seg.view(np.uint8), cv2.MORPH_OPEN, kernel) > 0
+            seg = seg | (holes(seg) & (win == 0))
+        if config.smooth_radius_px > 0:
+            seg = open_mask(seg.view(np.uint8), config.smooth_radius_px) > 0
         n, comp, stats, _ = cv2.connectedComponentsWithStats(seg.view(np.uint8), connectivity=8)
         big = np.flatnonzero(stats[:, cv2.CC_STAT_AREA] >= config.min_area_px)
         seg = np.isin(comp, big[big > 0])

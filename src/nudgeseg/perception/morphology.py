@@ -90,9 +90,7 @@ def fill_holes(mask: NDArray[np.bool_] | NDArray[np.uint8]) -> NDArray[np.bool_]
     return _flood_outside(mask) != 2
 
 
-def bounding_box(
-    mask: NDArray[np.bool_], *, margin_px: int = 0
-) -> Box | None:
+def bounding_box(mask: NDArray[np.bool_], *, margin_px: int = 0) -> Box | None:
     """Bounding box of the True pixels of ``mask``, grown by ``margin_px`` and clipped.
 
     Parameters
