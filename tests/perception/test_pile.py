@@ -103,7 +103,7 @@ def test_threshold_is_robust_and_small_blobs_are_dropped() -> None:
     small[10:16, 300:306] = 9.0  # 36 px speck, below min_blob_area
     est = find_pile(small)
     assert est.blobs.max() == 3 and not est.blobs[10:16, 300:306].any()
-    est = find_pile(small, config=PileConfig(min_blob_area=20, open_px=0))
+    est = find_pile(small, config=PileConfig(min_blob_area=20, open_radius_px=0))
     assert est.blobs.max() == 4
 
 

@@ -26,6 +26,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from nudgeseg.perception.checks import check_flow, check_image, check_mask
+from nudgeseg.perception.morphology import disk
 from nudgeseg.robot.interface import Frame
 
 __all__ = [
@@ -153,8 +154,9 @@ class DISConfig:
       object edges), 0.95 (``medium``), 0.97 (``ultrafast`` with ``finest_scale=1``,
       17 ms).
 
-    ``medium`` alone spends the whole 50 ms perception budget, so ``ultrafast`` is the
-    default; ``finest_scale=1`` is the better-but-slower option.
+    ``medium`` alone spends the whole 50 ms perception budget, so the default is
+    ``ultrafast`` with ``finest_scale=1`` (the preset alone stops at level 2): the best
+    of these at a third of ``medium``'s time.
     """
 
     preset: Literal["ultrafast", "fast", "medium"] = "ultrafast"  # DIS preset
@@ -318,8 +320,7 @@ class OracleFlow:
         flow = check_flow("flow (from lookup)", flow, shape)
         edge = np.zeros(shape, np.float32)
         if self.edge_radius_px > 0:
-            d = 2 * self.edge_radius_px + 1
-            kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (d, d))
+            kernel = disk(self.edge_radius_px)
             f = np.ascontiguousarray(flow, dtype=np.float32)
             spread = cv2.dilate(f, kernel) - cv2.erode(f, kernel)
             edge = np.hypot(spread[..., 0], spread[..., 1]).astype(np.float32)

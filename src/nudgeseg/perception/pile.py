@@ -16,9 +16,20 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from nudgeseg.perception.checks import check_map
+from nudgeseg.perception.checks import check_flow, check_map
+from nudgeseg.perception.morphology import disk, open_mask
 
-__all__ = ["PileConfig", "PileEstimate", "PileNotFoundError", "find_pile", "rho_threshold"]
+__all__ = [
+    "PileConfig",
+    "PileEstimate",
+    "PileNotFoundError",
+    "find_pile",
+    "rho_in_view",
+    "rho_threshold",
+]
+
+#: sigma of a normal distribution per unit of its median absolute deviation.
+_MAD_TO_SIGMA = 1.4826
 
 
 class PileNotFoundError(ValueError):
@@ -38,20 +49,27 @@ class PileConfig:
 
     mad_factor: float = 5.0  # k in median + k * sigma_MAD, sigma_MAD = 1.4826 MAD
     min_rho: float = 0.5  # absolute floor on the threshold, rho units (pixels for forward-backward)
-    open_px: int = 3  # diameter of the elliptic opening that removes speckle, pixels (0 = off)
-    close_px: int = 15  # diameter of the elliptic closing that joins boundary fragments, pixels
+    open_radius_px: int = 1  # radius of the disk opening that removes speckle, px (0 = off)
+    close_radius_px: int = 7  # radius of the disk closing that joins boundary fragments, px
     min_blob_area: int = 100  # smallest blob O_k kept, pixels
     border_px: int = 4  # image border ignored, pixels (flow there leaves the view)
     # Where the first push is aimed from N_1: the centroid of all blobs' hull C({O})
     # ("pile") or the centroid of the chosen blob O_kappa ("blob"); both lie inside C({O}).
     direction_target: Literal["pile", "blob"] = "pile"
+    # Not in the paper: rho of pixels whose flow leaves the other view (or comes within
+    # view_margin_px of its border) is ignored, see rho_in_view; the camera's motion, not
+    # the pile, makes them uncertain. The loop applies it before find_pile.
+    ignore_out_of_view: bool = True
+    view_margin_px: float = 16.0  # margin of rho_in_view, pixels (about one flow patch)
 
     def __post_init__(self) -> None:
         if not self.mad_factor >= 0:
             raise ValueError(f"mad_factor must be >= 0, got {self.mad_factor}")
         if not self.min_rho >= 0:
             raise ValueError(f"min_rho must be >= 0, got {self.min_rho}")
-        for name in ("open_px", "close_px", "border_px"):
+        if not self.view_margin_px >= 0:
+            raise ValueError(f"view_margin_px must be >= 0, got {self.view_margin_px}")
+        for name in ("open_radius_px", "close_radius_px", "border_px"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.min_blob_area < 1:
@@ -94,11 +112,44 @@ def rho_threshold(uncertainty: NDArray[np.float32], *, config: PileConfig = Pile
     values = np.asarray(uncertainty, dtype=np.float32).ravel()
     med = float(np.median(values))
     mad = float(np.median(np.abs(values - med)))
-    return max(config.min_rho, med + config.mad_factor * 1.4826 * mad)
+    return max(config.min_rho, med + config.mad_factor * _MAD_TO_SIGMA * mad)
 
 
-def _ellipse(diameter: int) -> NDArray[np.uint8]:
-    return np.asarray(cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (diameter, diameter)), np.uint8)
+def rho_in_view(
+    flow: NDArray[np.float32],
+    rho: NDArray[np.float32],
+    *,
+    margin_px: float = PileConfig.view_margin_px,
+) -> NDArray[np.float32]:
+    """ρ with the pixels whose flow leaves the other view set to zero.
+
+    A pixel whose flow points out of the image, or to within ``margin_px`` (about one
+    flow patch) of its border, has no reliable correspondence because the camera moved,
+    not because the pile occludes it; its ρ says nothing about depth and would put a
+    band of "pile" along the image border. Not in the paper (``ignore_out_of_view``).
+
+    Parameters
+    ----------
+    flow : (H, W, 2) float32 flow of the camera motion, (dx, dy) pixels.
+    rho : (H, W) float32 uncertainty of that flow.
+    margin_px : pixels, >= 0.
+
+    Returns
+    -------
+    (H, W) float32 ρ, zero where the flow leaves the view or the pixel lies within
+    ``margin_px`` of the reference image's own border.
+    """
+    rho = check_map("rho", rho)
+    flow = check_flow("flow", flow, rho.shape)
+    h, w = rho.shape
+    us = np.arange(w, dtype=np.float32)[None, :] + flow[..., 0]
+    vs = np.arange(h, dtype=np.float32)[:, None] + flow[..., 1]
+    inside = (us >= margin_px) & (us <= w - 1 - margin_px)
+    inside &= (vs >= margin_px) & (vs <= h - 1 - margin_px)
+    # The pixels near the reference image's own border have no full patch either.
+    m = int(np.ceil(margin_px))
+    inside[:m], inside[h - m :], inside[:, :m], inside[:, w - m :] = False, False, False, False
+    return np.where(inside, rho, 0.0).astype(np.float32)
 
 
 def _hull_of_mask(mask: NDArray[np.uint8]) -> NDArray[np.float64]:
@@ -118,6 +169,37 @@ def _polygon_centroid(polygon: NDArray[np.float64]) -> NDArray[np.float64]:
     if abs(area) < 1e-9:
         return polygon.mean(axis=0)
     return np.array([((x + xn) * cross).sum() / (6 * area), ((y + yn) * cross).sum() / (6 * area)])
+
+
+def _blob_mask(rho: NDArray[np.float32], threshold: float, config: PileConfig) -> NDArray[np.uint8]:
+    """0/1 uint8 mask of ``rho > threshold`` off the border, opened and closed."""
+    h, w = rho.shape
+    b = config.border_px
+    mask = (rho > threshold).view(np.uint8)
+    if b > 0:
+        mask[:b], mask[h - b :], mask[:, :b], mask[:, w - b :] = 0, 0, 0, 0
+    mask = open_mask(mask, config.open_radius_px)
+    if config.close_radius_px > 0:
+        closed = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, disk(config.close_radius_px))
+        mask = np.asarray(closed, np.uint8)
+    return mask
+
+
+def _push_direction(
+    first_point: NDArray[np.float64],
+    targets: list[NDArray[np.float64]],
+    us: NDArray[np.float64],
+    vs: NDArray[np.float64],
+) -> NDArray[np.float64]:
+    """Unit vector from ``first_point`` to the first of ``targets`` it does not coincide
+    with, else the major axis of the blob's pixels ``(us, vs)``."""
+    for target in targets:
+        d = target - first_point
+        if np.linalg.norm(d) > 1e-6:
+            return np.asarray(d / np.linalg.norm(d), np.float64)
+    # Degenerate: a blob whose farthest hull vertex is its centroid has no extent.
+    cov = np.cov(np.stack([us, vs])) if us.size > 1 else np.eye(2)
+    return np.asarray(np.linalg.eigh(cov)[1][:, -1], np.float64)
 
 
 def find_pile(
@@ -165,17 +247,7 @@ def find_pile(
     # A quarter of the pixels estimate the median and MAD as well as all of them do,
     # at a quarter of the cost of the partial sorts.
     threshold = rho_threshold(rho[b : h - b : 2, b : w - b : 2], config=config)
-    mask = (rho > threshold).view(np.uint8)
-    if b > 0:
-        mask[:b], mask[h - b :], mask[:, :b], mask[:, w - b :] = 0, 0, 0, 0
-    if config.open_px > 1:
-        mask = np.asarray(
-            cv2.morphologyEx(mask, cv2.MORPH_OPEN, _ellipse(config.open_px)), np.uint8
-        )
-    if config.close_px > 1:
-        closed = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, _ellipse(config.close_px))
-        mask = np.asarray(closed, np.uint8)
-
+    mask = _blob_mask(rho, threshold, config)
     n, components, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
     comp = np.asarray(components, dtype=np.int32)
     keep = np.flatnonzero(stats[1:, cv2.CC_STAT_AREA] >= config.min_blob_area) + 1
@@ -221,17 +293,7 @@ def find_pile(
     targets = [pile_centroid, blob_centroid]
     if config.direction_target == "blob":
         targets.reverse()
-    direction = None
-    for target in targets:
-        d = target - first_point
-        if np.linalg.norm(d) > 1e-6:
-            direction = d / np.linalg.norm(d)
-            break
-    if direction is None:
-        # Degenerate: a blob whose farthest hull vertex is its centroid has no extent.
-        cov = np.cov(np.stack([us, vs])) if us.size > 1 else np.eye(2)
-        direction = np.linalg.eigh(cov)[1][:, -1]
-
+    direction = _push_direction(first_point, targets, us, vs)
     return PileEstimate(
         blobs=blobs,
         hull=hull.astype(bool),
