@@ -168,7 +168,7 @@ def test_homography_only_flow_yields_no_segments_and_object_on_top_is_found() ->
 def test_compensation_leaves_pure_object_motion_unchanged() -> None:
     obj = disc((160, 120), 50)
     flow = polar_flow(obj, 7.0, -60.0)
-    residual, hom = compensate_camera_motion(flow)
+    residual, hom = compensate_camera_motion(flow, config=ClusterConfig())
     np.testing.assert_array_equal(hom, np.eye(3))
     np.testing.assert_array_equal(residual, flow)
 
@@ -304,16 +304,20 @@ def test_one_rotating_body_is_not_split() -> None:
 
 
 def test_parts_of_a_cluster_that_do_not_touch_become_separate_segments() -> None:
-    # Two boxes moving alike, 6 px apart: closer than tau_d, so DBSCAN joins their grid
-    # points into one cluster, but no moving pixel connects them.
+    # Two boxes moving alike, 2 px apart: their nearest grid points are 8 px apart,
+    # closer than tau_d, so DBSCAN joins them into one cluster, but no moving pixel
+    # connects them.
     a, b = np.zeros((H, W), bool), np.zeros((H, W), bool)
     a[80:160, 60:150] = True
-    b[80:160, 156:246] = True
+    b[80:160, 152:242] = True
     flow = polar_flow(a | b, 6.0, 20.0)
     img = np.zeros((H, W), np.uint8)
     labels = segment_motion(img, img, flow, config=_plain()).labels
     assert labels.max() == 2
     assert iou(best_segment(labels, a), a) > 0.9 and iou(best_segment(labels, b), b) > 0.9
+    # Switched off (not in the paper), the two pieces stay one segment.
+    joined = segment_motion(img, img, flow, config=_plain(split_disconnected=False)).labels
+    assert joined.max() == 1 and iou(joined == 1, a | b) > 0.9
 
 
 def test_a_given_homography_replaces_the_fit() -> None:

@@ -113,6 +113,16 @@ def test_mean_iou_identical_disjoint_permuted_and_extra() -> None:
     assert (la, lb) == ([1, 2], [1]) and iou[1, 0] == 1.0 and iou[0, 0] == 0.0
 
 
+def test_iou_and_overlap_matrices_differ_only_in_the_denominator() -> None:
+    a = _labels(_box(0, 10, 0, 10), _box(50, 60, 50, 60))  # 100 px each
+    b = _labels(_box(0, 10, 5, 25))  # 200 px, shares 50 px with a's first segment
+    iou, la, lb = iou_matrix(a, b)
+    ov, la2, lb2 = overlap_matrix(a, b)
+    assert (la, lb) == (la2, lb2) == ([1, 2], [1])
+    np.testing.assert_allclose(iou, [[50 / 250], [0.0]])
+    np.testing.assert_allclose(ov, [[50 / 100], [0.0]])
+
+
 def test_overlap_is_relative_to_the_smaller_mask() -> None:
     big, small = _box(10, 50, 10, 50), _box(20, 30, 20, 30)
     ov, _, _ = overlap_matrix(_labels(big), _labels(small))
@@ -166,6 +176,10 @@ def test_uncovered_part_that_moved_with_the_cluster_stays() -> None:
     out = refine(_labels(left | right), _labels(left & ~hole), config=CFG, flow=flow)
     assert out.max() == 1
     np.testing.assert_array_equal(out == 1, left | right)
+    # As printed (moved_with off): the uncovered right part is split off all the same.
+    printed = dataclasses.replace(CFG, moved_with=False)
+    out = refine(_labels(left | right), _labels(left & ~hole), config=printed, flow=flow)
+    assert out.max() == 2 and _iou(out == 2, right) > 0.98
 
 
 def test_cluster_overlapping_nothing_is_new_and_untouched_segments_are_kept() -> None:
@@ -198,6 +212,12 @@ def test_cluster_spanning_two_known_segments_does_not_merge_them() -> None:
     assert _iou(ref.labels == 1, a) > 0.8 and _iou(ref.labels == 2, b) > 0.8
     assert ((ref.labels > 0) == cluster).all()
     assert [(e.action, e.parents) for e in ref.events] == [("updated", (1,)), ("updated", (2,))]
+    # As printed (divide_clusters off): the cluster updates the segment it overlaps most
+    # (a tie here, so the lower label) and takes all its pixels; b keeps nothing.
+    printed = dataclasses.replace(CFG, divide_clusters=False)
+    ref = refine_hypothesis(_labels(a, b), _labels(cluster), config=printed)
+    np.testing.assert_array_equal(ref.labels, _labels(cluster))
+    assert [(e.action, e.parents) for e in ref.events] == [("updated", (1,))]
 
 
 def test_cluster_does_not_absorb_a_solid_part_of_another_segment() -> None:
@@ -414,6 +434,9 @@ def test_regularize_fills_holes_drops_specks_and_keeps_order() -> None:
     inner = _labels(big & ~hole, hole)
     kept = regularize(_created(inner), config=MaskConfig(min_area_px=10, smooth_radius_px=0))
     assert (kept.labels[hole] == 2).all()
+    # Switched off (as in the paper), the hypothesis passes unchanged.
+    off = regularize(_created(labels), config=dataclasses.replace(CFG, regularize=False))
+    np.testing.assert_array_equal(off.labels, labels)
 
 
 def test_warp_flow_moves_only_the_given_sources() -> None:

@@ -11,6 +11,7 @@ from nudgeseg.perception.pile import (
     PileEstimate,
     PileNotFoundError,
     find_pile,
+    rho_in_view,
     rho_threshold,
 )
 
@@ -127,3 +128,27 @@ def test_find_pile_rejects_bad_inputs() -> None:
         find_pile([[0.0]])  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="direction_target"):
         PileConfig(direction_target="table")  # type: ignore[arg-type]
+
+
+def test_rho_in_view_drops_the_band_that_leaves_the_view() -> None:
+    # The camera moved 30 px left: the right band's flow leaves the view, and there the
+    # flow's round trip fails (high rho) although nothing stands out of the table.
+    rho, blobs = rho_map(3)
+    h, w = rho.shape
+    flow = np.zeros((h, w, 2), np.float32)
+    flow[..., 0] = 30.0
+    rho = rho.copy()
+    rho[:, w - 40 :] = 5.0
+    in_view = rho_in_view(flow, rho, margin_px=16.0)
+    assert not in_view[:, w - 46 :].any() and not in_view[:16].any()
+    np.testing.assert_array_equal(in_view[20:-20, 20 : w - 50], rho[20:-20, 20 : w - 50])
+    # With the band ignored (PileConfig.ignore_out_of_view, the default) the pile is
+    # the blobs; without, the band becomes part of it.
+    assert PileConfig().ignore_out_of_view
+    with_band = find_pile(rho).hull
+    without = find_pile(in_view).hull
+    assert with_band[:, w - 30 :].any() and not without[:, w - 30 :].any()
+    truth = np.any(blobs, axis=0)
+    assert (without & truth).sum() > 0.9 * truth.sum()
+    with pytest.raises(ValueError, match="flow must have spatial shape"):
+        rho_in_view(flow[:-1], rho)
