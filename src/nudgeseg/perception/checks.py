@@ -89,10 +89,17 @@ def check_flow(name: str, flow: Any, shape: tuple[int, int] | None = None) -> ND
         raise ValueError(f"{name} must have shape (H, W, 2), got {flow.shape}")
     if flow.size == 0:
         raise ValueError(f"{name} must be non-empty, got shape {flow.shape}")
-    if not (np.issubdtype(flow.dtype, np.floating) or np.issubdtype(flow.dtype, np.integer)):
-        raise ValueError(f"{name} must have a real numeric dtype, got {flow.dtype}")
-    _check_shape(name, flow, shape)
-    out = np.ascontiguousarray(flow, dtype=np.float32)
+    return _finite_float32(name, flow, shape)
+
+
+def _finite_float32(
+    name: str, arr: np.ndarray, shape: tuple[int, int] | None
+) -> NDArray[np.float32]:
+    """``arr`` as a C-contiguous float32 array, if it is real, finite and of ``shape``."""
+    if not (np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)):
+        raise ValueError(f"{name} must have a real numeric dtype, got {arr.dtype}")
+    _check_shape(name, arr, shape)
+    out = np.ascontiguousarray(arr, dtype=np.float32)
     n_bad = int(np.count_nonzero(~np.isfinite(out)))
     if n_bad:
         raise ValueError(f"{name} has {n_bad} non-finite values (NaN or inf) of {out.size}")
@@ -116,14 +123,7 @@ def check_map(name: str, values: Any, shape: tuple[int, int] | None = None) -> N
         raise ValueError(f"{name} must be a (H, W) numpy array, got {_describe(values)}")
     if values.ndim != 2 or values.size == 0:
         raise ValueError(f"{name} must be a non-empty 2-D (H, W) array, got shape {values.shape}")
-    if not (np.issubdtype(values.dtype, np.floating) or np.issubdtype(values.dtype, np.integer)):
-        raise ValueError(f"{name} must have a real numeric dtype, got {values.dtype}")
-    _check_shape(name, values, shape)
-    out = np.ascontiguousarray(values, dtype=np.float32)
-    n_bad = int(np.count_nonzero(~np.isfinite(out)))
-    if n_bad:
-        raise ValueError(f"{name} has {n_bad} non-finite values (NaN or inf) of {out.size}")
-    return out
+    return _finite_float32(name, values, shape)
 
 
 def check_mask(name: str, mask: Any, shape: tuple[int, int] | None = None) -> NDArray[np.bool_]:

@@ -185,6 +185,37 @@ def _blob_mask(rho: NDArray[np.float32], threshold: float, config: PileConfig) -
     return mask
 
 
+def _first_point(
+    chosen_hull: NDArray[np.float64], blob_centroid: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    """Eq. (1): N_1 = argmax_x || C(O_kappa)_x - centroid(O_kappa) ||, (2,) (u, v).
+
+    The maximum of a convex function over a convex polygon is attained at a vertex.
+    """
+    dist = np.linalg.norm(chosen_hull - blob_centroid, axis=1)
+    return chosen_hull[int(np.argmax(dist))].copy()
+
+
+def _blob_components(
+    mask: NDArray[np.uint8], min_area: int
+) -> tuple[NDArray[np.int32], NDArray[np.int32], NDArray[np.intp]]:
+    """8-connected components of ``mask`` (int32 image), their ``cv2`` stats, and the
+    component numbers of at least ``min_area`` pixels."""
+    _, components, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    comp = np.asarray(components, dtype=np.int32)
+    keep = np.flatnonzero(stats[1:, cv2.CC_STAT_AREA] >= min_area) + 1
+    return comp, np.asarray(stats, np.int32), keep
+
+
+def _blob_roi(
+    comp: NDArray[np.int32], stats: NDArray[np.int32], component: int
+) -> tuple[tuple[slice, slice], NDArray[np.bool_]]:
+    """Bounding box of a component and its mask within the box."""
+    x, y, bw, bh = stats[component, :4]
+    roi = np.s_[y : y + bh, x : x + bw]
+    return roi, comp[roi] == component
+
+
 def _push_direction(
     first_point: NDArray[np.float64],
     targets: list[NDArray[np.float64]],
@@ -248,28 +279,21 @@ def find_pile(
     # at a quarter of the cost of the partial sorts.
     threshold = rho_threshold(rho[b : h - b : 2, b : w - b : 2], config=config)
     mask = _blob_mask(rho, threshold, config)
-    n, components, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
-    comp = np.asarray(components, dtype=np.int32)
-    keep = np.flatnonzero(stats[1:, cv2.CC_STAT_AREA] >= config.min_blob_area) + 1
+    comp, stats, keep = _blob_components(mask, config.min_blob_area)
     if keep.size == 0:
         raise PileNotFoundError(
             f"no blob of rho > {threshold:.3g} with area >= {config.min_blob_area} px "
             f"(rho median {float(np.median(rho)):.3g}, max {float(rho.max()):.3g}); "
             "move the camera further, or lower PileConfig.mad_factor / min_rho"
         )
-    remap = np.zeros(n, np.uint16)
+    remap = np.zeros(len(stats), np.uint16)
     remap[keep] = np.arange(1, keep.size + 1, dtype=np.uint16)
     blobs = np.take(remap, comp)
-
-    def blob_roi(component: int) -> tuple[tuple[slice, slice], NDArray[np.bool_]]:
-        x, y, bw, bh = stats[component, :4]
-        roi = np.s_[y : y + bh, x : x + bw]
-        return roi, comp[roi] == component
 
     # E(rho(O_k)) per blob, each over its bounding box only.
     mean_rho = np.empty(keep.size)
     for k, component in enumerate(keep):
-        roi, sel = blob_roi(int(component))
+        roi, sel = _blob_roi(comp, stats, int(component))
         mean_rho[k] = float(rho[roi][sel].mean())
     kappa = int(np.argmax(mean_rho)) + 1
 
@@ -278,18 +302,14 @@ def find_pile(
     cv2.fillConvexPoly(hull, np.round(hull_polygon).astype(np.int32), 1)
     pile_centroid = _polygon_centroid(hull_polygon)
 
-    roi, chosen = blob_roi(int(keep[kappa - 1]))
+    roi, chosen = _blob_roi(comp, stats, int(keep[kappa - 1]))
     origin = np.array([roi[1].start, roi[0].start], np.float64)
     vs, us = np.nonzero(chosen)
     us = us + origin[0]
     vs = vs + origin[1]
     blob_centroid = np.array([us.mean(), vs.mean()])
     chosen_hull = _hull_of_mask(chosen.view(np.uint8)) + origin
-    # Eq. (1): N_1 = argmax_x || C(O_kappa)_x - centroid(O_kappa) ||; the maximum of a
-    # convex function over a convex polygon is attained at a vertex.
-    dist = np.linalg.norm(chosen_hull - blob_centroid, axis=1)
-    first_point = chosen_hull[int(np.argmax(dist))].copy()
-
+    first_point = _first_point(chosen_hull, blob_centroid)
     targets = [pile_centroid, blob_centroid]
     if config.direction_target == "blob":
         targets.reverse()
