@@ -966,7 +966,8 @@ def segment_motion(
     The motion mask is :func:`motion_mask`'s photometric one with
     ``config.halo_removal``, a plain flow-magnitude mask without. Clusters holding
     several affine motions are split (``max_motions``, see :func:`_split_by_affine`),
-    and all are refined by :func:`refine_segments` unless ``refine_band_px`` is 0.
+    all are refined by :func:`refine_segments` unless ``refine_band_px`` is 0, and with
+    ``split_disconnected`` each connected piece of a segment becomes a segment.
 
     Parameters
     ----------
