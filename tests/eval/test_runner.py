@@ -21,6 +21,8 @@ import pytest
 from nudgeseg.eval import methods as methods_module
 from nudgeseg.eval.cli_eval import build_blocks, main
 from nudgeseg.eval.methods import (
+    ADDITION_METHODS,
+    DEFAULT_METHODS,
     METHODS,
     TABLE_III_NOISE,
     EvalSettings,
@@ -39,7 +41,7 @@ from nudgeseg.eval.runner import (
     run_eval,
 )
 from nudgeseg.eval.sequences import EVAL_SEED_BASE, TUNING_SEEDS, resolve_sequence, trial_seed
-from nudgeseg.perception.loop import NudgeSegConfig
+from nudgeseg.perception.loop import ADDITIONS, NudgeSegConfig
 from nudgeseg.sim.world import CameraConfig, WorldConfig
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -87,7 +89,10 @@ def test_noise_settings_parse_and_name_themselves() -> None:
 
 def test_methods_registry() -> None:
     assert resolve_methods("nudgeseg, passive-fh,nudgeseg") == ("nudgeseg", "passive-fh")
-    assert resolve_methods("all") == tuple(METHODS)
+    assert resolve_methods("all") == DEFAULT_METHODS
+    assert resolve_methods("additions") == ADDITION_METHODS
+    assert set(DEFAULT_METHODS) | set(ADDITION_METHODS) == set(METHODS)
+    assert not set(ADDITION_METHODS) & {m for b in all_tables_blocks() for m in b.methods}
     with pytest.raises(ValueError, match="'mask-rcnn'"):
         resolve_methods("nudgeseg,mask-rcnn")
     # Each ablation changes exactly what its name says.
@@ -107,6 +112,11 @@ def test_methods_registry() -> None:
     assert paper.method == dataclasses.replace(NudgeSegConfig.paper(), max_nudges=2)
     assert paper.method != base.method and paper.method.max_nudges == 2
     assert dataclasses.replace(paper, method=base.method) == base  # nothing else changes
+    # without-X: exactly one switch of the defaults is off, the one of addition X.
+    for name in ADDITIONS:
+        spec = method_spec(f"without-{name}", base)
+        assert spec.method == base.method.without(name) != base.method
+        assert dataclasses.replace(spec, method=base.method) == base
     with pytest.raises(ValueError, match="passive"):
         method_spec("passive-fh", base)
 
@@ -141,10 +151,10 @@ def test_all_covers_every_table(ycb_dir: Path) -> None:
     blocks = all_tables_blocks()
     settings = dataclasses.replace(SMALL, ycb_dir=str(ycb_dir))
     keys = {k for j in plan_jobs(blocks, trials=1, settings=settings) for k in j.keys}
-    # Tables I-II: every method but pwc-flow on the four sequences; Table III: 6 noisy
-    # settings x 2 flows.
-    assert NOT_IN_TABLES == ("pwc-flow",)
-    assert len(keys) == 4 * (len(METHODS) - 1) + 6 * 2
+    # Tables I-II: every method but pwc-flow and the without-* ones on the four
+    # sequences; Table III: 6 noisy settings x 2 flows.
+    assert NOT_IN_TABLES == ("pwc-flow", *ADDITION_METHODS)
+    assert len(keys) == 4 * (len(METHODS) - len(NOT_IN_TABLES)) + 6 * 2
     assert not any(k[2] == "pwc-flow" for k in keys)
     assert ("grassmoss", 0, "oracle-flow", "A30") in keys
 

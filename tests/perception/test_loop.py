@@ -504,3 +504,30 @@ def test_the_default_segmenter_and_policy_satisfy_their_protocols() -> None:
     for kind in POLICIES:
         policy = make_policy(PolicyConfig(kind=kind))
         assert isinstance(policy, Policy) and policy.name == kind
+
+
+def test_paper_switches_off_every_addition_and_only_those() -> None:
+    from nudgeseg.perception.loop import ADDITIONS
+
+    def get(cfg: object, path: str) -> object:
+        for part in path.split("."):
+            cfg = getattr(cfg, part)
+        return cfg
+
+    default, paper = NudgeSegConfig(), NudgeSegConfig.paper()
+    for a in ADDITIONS.values():
+        assert get(paper, a.field) == a.off, a.name
+        assert get(default, a.field) != a.off, a.name
+        alone = default.without(a.name)
+        assert get(alone, a.field) == a.off
+        assert (
+            dataclasses.replace(
+                alone, **{a.field.split(".")[0]: get(default, a.field.split(".")[0])}
+            )
+            == default
+        )
+    # Everything the paper leaves to the user keeps its tuned value.
+    assert paper.cluster.tau_d == default.cluster.tau_d and paper.masks.tau_h == default.masks.tau_h
+    assert paper.max_nudges == default.max_nudges
+    with pytest.raises(ValueError, match="'no-such-step'"):
+        default.without("no-such-step")

@@ -49,7 +49,8 @@ def _add_eval_args(p: argparse.ArgumentParser) -> None:
     what.add_argument(
         "--methods",
         default=None,
-        help=f"comma-separated methods or 'all' (default all): {', '.join(METHODS)}",
+        help=f"comma-separated methods, 'all' (the default: every method but the without-* "
+        f"ones) or 'additions' (every without-* method): {', '.join(METHODS)}",
     )
     what.add_argument(
         "--noise",
@@ -133,10 +134,15 @@ def build_blocks(args: argparse.Namespace) -> tuple[Any, ...]:
         On neither or both of ``--sequence`` and ``--all``, ``--noise`` with ``--all``, an
         unknown method or a bad noise setting.
     """
-    from nudgeseg.eval.methods import METHODS, TABLE_III_NOISE, NoiseSetting, resolve_methods
+    from nudgeseg.eval.methods import (
+        DEFAULT_METHODS,
+        TABLE_III_NOISE,
+        NoiseSetting,
+        resolve_methods,
+    )
     from nudgeseg.eval.runner import NOT_IN_TABLES, Block, all_tables_blocks
 
-    methods = resolve_methods(args.methods) if args.methods else tuple(METHODS)
+    methods = resolve_methods(args.methods) if args.methods else DEFAULT_METHODS
     if args.all:
         if args.sequence:
             raise ValueError("give either --all or --sequence, not both")

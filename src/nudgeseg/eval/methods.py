@@ -56,12 +56,13 @@ from nudgeseg.eval.baselines import segment as passive_segment
 from nudgeseg.eval.metrics import SegmentationScores, best_time_index, score_segmentation
 from nudgeseg.eval.sequences import SequenceSpec, trial_seed
 from nudgeseg.eval.trial import TrialOutcome, TrialSpec
-from nudgeseg.perception.loop import NudgeSegConfig
+from nudgeseg.perception.loop import ADDITIONS, NudgeSegConfig
 from nudgeseg.sim.world import WorldConfig
 
 __all__ = [
     "METHODS",
     "DEFAULT_METHODS",
+    "ADDITION_METHODS",
     "TABLE_II_METHODS",
     "EvalSettings",
     "Method",
@@ -200,6 +201,13 @@ def _as_printed(spec: TrialSpec) -> TrialSpec:
     return dataclasses.replace(spec, method=paper)
 
 
+def _without(addition: str) -> Callable[[TrialSpec], TrialSpec]:
+    def configure(spec: TrialSpec) -> TrialSpec:
+        return dataclasses.replace(spec, method=spec.method.without(addition))
+
+    return configure
+
+
 def _random_policy(spec: TrialSpec) -> TrialSpec:
     policy = dataclasses.replace(spec.method.policy, kind="random")
     return dataclasses.replace(spec, method=dataclasses.replace(spec.method, policy=policy))
@@ -259,10 +267,22 @@ METHODS: dict[str, Method] = {
         )
         for name, seg in SEGMENTERS.items()
     },
+    # One ablation per addition beyond the paper: NudgeSeg with that one switched off.
+    **{
+        f"without-{a.name}": Method(
+            f"without-{a.name}",
+            "active",
+            f"NudgeSeg without one addition ({a.section}): {a.description}",
+            _without(a.name),
+        )
+        for a in ADDITIONS.values()
+    },
 }
 
-#: What ``--methods`` defaults to, and Table II's methods in its column order.
-DEFAULT_METHODS: tuple[str, ...] = tuple(METHODS)
+#: The ``without-*`` methods; ``--methods additions`` names them all.
+ADDITION_METHODS: tuple[str, ...] = tuple(f"without-{a}" for a in ADDITIONS)
+#: What ``--methods`` (and ``all``) means: every method but the ``without-*`` ones.
+DEFAULT_METHODS: tuple[str, ...] = tuple(m for m in METHODS if m not in ADDITION_METHODS)
 TABLE_II_METHODS: tuple[str, ...] = (
     "nudgeseg",
     "paper",
@@ -273,7 +293,10 @@ TABLE_II_METHODS: tuple[str, ...] = (
 
 
 def resolve_methods(names: str | list[str] | tuple[str, ...]) -> tuple[str, ...]:
-    """Split and check a comma-separated method list (``all`` for every method).
+    """Split and check a comma-separated method list.
+
+    ``all`` stands for :data:`DEFAULT_METHODS`, ``additions`` for
+    :data:`ADDITION_METHODS` (NudgeSeg without each addition beyond the paper).
 
     Raises
     ------
@@ -286,11 +309,13 @@ def resolve_methods(names: str | list[str] | tuple[str, ...]) -> tuple[str, ...]
         n = raw.strip()
         if not n:
             continue
-        if n == "all":
-            out.extend(METHODS)
+        if n in ("all", "additions"):
+            out.extend(DEFAULT_METHODS if n == "all" else ADDITION_METHODS)
             continue
         if n not in METHODS:
-            raise ValueError(f"unknown method {n!r}: choose from {list(METHODS)} or 'all'")
+            raise ValueError(
+                f"unknown method {n!r}: choose from {list(METHODS)}, 'all' or 'additions'"
+            )
         out.append(n)
     if not out:
         raise ValueError(f"no method given in {names!r}")

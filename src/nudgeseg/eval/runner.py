@@ -66,6 +66,7 @@ from typing import Any
 
 from nudgeseg import io
 from nudgeseg.eval.methods import (
+    ADDITION_METHODS,
     METHODS,
     TABLE_III_NOISE,
     EvalSettings,
@@ -132,8 +133,10 @@ class Block:
 
 #: Methods ``--all`` leaves out: ``pwc-flow`` is in none of Tables I-III (it compares
 #: our learned flow with DIS, docs/flow.md) and costs 3-10x a DIS trial on a CPU, which
-#: would nearly double the run; ``--methods pwc-flow`` runs it on the same trials.
-NOT_IN_TABLES: tuple[str, ...] = ("pwc-flow",)
+#: would nearly double the run; ``--methods pwc-flow`` runs it on the same trials. The
+#: ``without-*`` ablations (one addition beyond the paper off each) are 15 more NudgeSeg
+#: runs per trial; ``benchmarks/bench_additions.py`` runs them.
+NOT_IN_TABLES: tuple[str, ...] = ("pwc-flow", *ADDITION_METHODS)
 
 
 def all_tables_blocks() -> tuple[Block, ...]:

@@ -41,7 +41,7 @@ import dataclasses
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -60,14 +60,20 @@ from nudgeseg.perception.masks import (
     warp_labels,
     warp_mask,
 )
-from nudgeseg.perception.pile import PileConfig, PileEstimate, PileNotFoundError, find_pile
+from nudgeseg.perception.morphology import Box, bounding_box, near_segments
+from nudgeseg.perception.pile import (
+    PileConfig,
+    PileEstimate,
+    PileNotFoundError,
+    find_pile,
+    rho_in_view,
+)
 from nudgeseg.perception.policy import Policy, PolicyConfig, PolicyView, make_policy
-from nudgeseg.perception.segmenter import Box, DBSCANSegmenter, MotionSegmenter
+from nudgeseg.perception.segmenter import DBSCANSegmenter, MotionSegmenter
 from nudgeseg.perception.termination import (
     ConvergenceWindow,
     TerminationConfig,
     lost_area,
-    near_segments,
     unexplained_regions,
     verification_incomplete,
     verification_nudge,
@@ -76,6 +82,8 @@ from nudgeseg.robot.interface import Frame, Robot
 
 __all__ = [
     "NudgeSegConfig",
+    "Addition",
+    "ADDITIONS",
     "StepTimings",
     "StepRecord",
     "NudgeSegResult",
@@ -127,32 +135,28 @@ class NudgeSegConfig:
 
     @classmethod
     def paper(cls) -> NudgeSegConfig:
-        """The method as printed: every addition beyond the paper switched off.
+        """The method as printed: every addition of :data:`ADDITIONS` switched off.
 
         What "as printed" means where the paper is vague is written at each switch;
         the thresholds the paper leaves to the user (τ_d, τ_M, τ_A, τ_H, τ, push
         lengths, the nudge budget) keep their tuned values.
         """
-        d = cls()
-        return dataclasses.replace(
-            d,
-            cluster=dataclasses.replace(
-                d.cluster,
-                compensate_camera=False,
-                halo_removal=False,
-                max_motions=1,
-                refine_band_px=0,
-            ),
-            masks=dataclasses.replace(d.masks, merge=False, fill_holes=False, smooth_radius_px=0),
-            termination=dataclasses.replace(
-                d.termination,
-                explore_unexplained=False,
-                resume_on_new_segment=False,
-                resume_on_lost_flow=False,
-            ),
-            max_flow_uncertainty=None,
-            roi_margin_px=None,
-        )
+        return cls().without(*ADDITIONS)
+
+    def without(self, *names: str) -> NudgeSegConfig:
+        """This config with the named :data:`ADDITIONS` switched off.
+
+        Raises
+        ------
+        ValueError
+            On a name that is not an addition (the message lists them).
+        """
+        cfg = self
+        for name in names:
+            if name not in ADDITIONS:
+                raise ValueError(f"unknown addition {name!r}; choose from {sorted(ADDITIONS)}")
+            cfg = _replace_path(cfg, ADDITIONS[name].field, ADDITIONS[name].off)
+        return cfg
 
     def __post_init__(self) -> None:
         if len(self.camera_translation_m) != 3 or not np.all(
@@ -174,6 +178,139 @@ class NudgeSegConfig:
                 raise ValueError(f"{name} must be >= 0, got {value}")
         if self.max_nudges < 1:
             raise ValueError(f"max_nudges must be >= 1, got {self.max_nudges}")
+
+
+def _replace_path(config: Any, path: str, value: Any) -> Any:
+    """``config`` with the dotted field ``path`` (e.g. ``"cluster.halo_removal"``) set."""
+    head, _, rest = path.partition(".")
+    if not rest:
+        return dataclasses.replace(config, **{head: value})
+    return dataclasses.replace(config, **{head: _replace_path(getattr(config, head), rest, value)})
+
+
+@dataclass(frozen=True)
+class Addition:
+    """A step of the method beyond the paper, and the switch that turns it off."""
+
+    name: str  # key of ADDITIONS
+    section: str  # the part of the paper it extends
+    field: str  # dotted NudgeSegConfig field that switches it
+    off: Any  # the field's value with the addition off (the method as printed)
+    description: str  # one line: what it does
+
+
+def _additions(*items: Addition) -> dict[str, Addition]:
+    return {a.name: a for a in items}
+
+
+#: Every addition beyond the paper, in the order of the method; ``paper()`` turns all off.
+ADDITIONS: dict[str, Addition] = _additions(
+    Addition(
+        "out-of-view-rho",
+        "II-A",
+        "pile.ignore_out_of_view",
+        False,
+        "rho of pixels whose flow leaves the view is no evidence of the pile",
+    ),
+    Addition(
+        "camera-compensation",
+        "II-B",
+        "cluster.compensate_camera",
+        False,
+        "the table plane's homography is removed from the flow before clustering",
+    ),
+    Addition(
+        "halo-removal",
+        "II-B",
+        "cluster.halo_removal",
+        False,
+        "a pixel moves only where its flow explains the frames better than the table's motion",
+    ),
+    Addition(
+        "affine-split",
+        "II-B",
+        "cluster.max_motions",
+        1,
+        "a cluster whose flow holds several affine motions is split, one segment per motion",
+    ),
+    Addition(
+        "edge-refinement",
+        "II-B",
+        "cluster.refine_band_px",
+        0,
+        "each cluster's affine motion competes with the table's for the pixels at its edge",
+    ),
+    Addition(
+        "split-disconnected",
+        "II-B",
+        "cluster.split_disconnected",
+        False,
+        "a cluster in several connected pieces becomes one segment per piece",
+    ),
+    Addition(
+        "rho-bound",
+        "II-B",
+        "max_flow_uncertainty",
+        None,
+        "flow that fails its round trip (rho above a bound) is not clustered",
+    ),
+    Addition(
+        "roi",
+        "II-B",
+        "roi_margin_px",
+        None,
+        "motion is looked for near the pile and the segments only",
+    ),
+    Addition(
+        "moved-with",
+        "Algorithm 1",
+        "masks.moved_with",
+        False,
+        "the uncovered part of a matched segment that moved with its cluster stays in it",
+    ),
+    Addition(
+        "divide-clusters",
+        "Algorithm 1",
+        "masks.divide_clusters",
+        False,
+        "a cluster over several segments is divided among them instead of merging them",
+    ),
+    Addition(
+        "regularize",
+        "Algorithm 1",
+        "masks.regularize",
+        False,
+        "every segment's holes are filled and its spurs opened",
+    ),
+    Addition(
+        "merge",
+        "Algorithm 1",
+        "masks.merge",
+        False,
+        "neighbours that moved as one body and were never seen apart are merged",
+    ),
+    Addition(
+        "explore-unexplained",
+        "II-C",
+        "termination.explore_unexplained",
+        False,
+        "parts of the pile that no segment explains are verified too, first",
+    ),
+    Addition(
+        "resume-on-new-segment",
+        "II-C",
+        "termination.resume_on_new_segment",
+        False,
+        "a verification push that reveals a new object sends the loop back to nudging",
+    ),
+    Addition(
+        "resume-on-lost-flow",
+        "II-C",
+        "termination.resume_on_lost_flow",
+        False,
+        "so does one that loses its flow over an object's worth of the pile (a topple)",
+    ),
+)
 
 
 @dataclass(frozen=True)
@@ -391,15 +528,7 @@ class _Run:
         margin = self.cfg.roi_margin_px
         if margin is None:
             return None
-        union = self.pile | (self.labels > 0)
-        rows = np.flatnonzero(union.any(axis=1))
-        if rows.size == 0:
-            return None
-        cols = np.flatnonzero(union.any(axis=0))
-        return (
-            slice(max(int(rows[0]) - margin, 0), int(rows[-1]) + margin + 1),
-            slice(max(int(cols[0]) - margin, 0), int(cols[-1]) + margin + 1),
-        )
+        return bounding_box(self.pile | (self.labels > 0), margin_px=margin)
 
     def _propagate(
         self,
@@ -501,7 +630,7 @@ class _Run:
         t2 = time.perf_counter()
         self.before, self.labels = frame1, np.zeros(frame1.image.shape, np.uint16)
         try:
-            pile = find_pile(_rho_in_view(active_flow), config=cfg.pile)
+            pile = find_pile(self._pile_evidence(active_flow), config=cfg.pile)
         except PileNotFoundError:
             return False
         t3 = time.perf_counter()
@@ -520,6 +649,13 @@ class _Run:
         )
         self.step(nudge)
         return True
+
+    def _pile_evidence(self, result: FlowResult) -> NDArray[np.float32]:
+        """ρ of the camera move, less what only says "left the view" (an addition)."""
+        pc = self.cfg.pile
+        if not pc.ignore_out_of_view:
+            return result.uncertainty
+        return rho_in_view(result.flow, result.uncertainty, margin_px=pc.view_margin_px)
 
     def interactive_phase(self) -> bool:
         """Sec. II-B: nudges chosen by the policy until ``H_{i+n}`` agrees with ``H_i``;
@@ -635,26 +771,6 @@ class _Run:
             }
             pending = [renumber[q] for q in pending if q in renumber]
         return "confirmed"
-
-
-def _rho_in_view(result: FlowResult, *, margin_px: float = 16.0) -> NDArray[np.float32]:
-    """ρ with the pixels whose flow leaves the other view set to zero.
-
-    A pixel whose flow points out of the image, or to within ``margin_px`` (about one
-    flow patch) of its border, has no reliable correspondence because the camera moved,
-    not because the pile occludes it; its ρ says nothing about depth and would put a
-    band of "pile" along the image border.
-    """
-    flow, rho = result.flow, result.uncertainty
-    h, w = rho.shape
-    us = np.arange(w, dtype=np.float32)[None, :] + flow[..., 0]
-    vs = np.arange(h, dtype=np.float32)[:, None] + flow[..., 1]
-    inside = (us >= margin_px) & (us <= w - 1 - margin_px)
-    inside &= (vs >= margin_px) & (vs <= h - 1 - margin_px)
-    # The pixels near the reference image's own border have no full patch either.
-    m = int(np.ceil(margin_px))
-    inside[:m], inside[-m:], inside[:, :m], inside[:, -m:] = False, False, False, False
-    return np.where(inside, rho, 0.0).astype(np.float32)
 
 
 def run_nudgeseg(

@@ -20,6 +20,7 @@ __all__ = [
     "disk",
     "fill_holes",
     "holes",
+    "near_segments",
     "open_mask",
     "segment_windows",
 ]
@@ -144,3 +145,16 @@ def segment_windows(
                 slice(max(box[1].start + c - pad_px, 0), min(box[1].stop + c + pad_px, w)),
             ),
         )
+
+
+def near_segments(*label_images: NDArray[np.uint16], margin_px: int) -> NDArray[np.bool_]:
+    """Pixels within ``margin_px`` of a segment of any of ``label_images``, (H, W) bool."""
+    shape = label_images[0].shape
+    union = np.zeros(shape, np.uint8)
+    for lab in label_images:
+        union |= (lab > 0).view(np.uint8)
+    out = np.zeros(shape, bool)
+    box = bounding_box(union > 0, margin_px=margin_px)
+    if box is not None:
+        out[box] = cv2.dilate(union[box], disk(margin_px)) > 0
+    return out

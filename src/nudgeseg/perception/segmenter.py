@@ -21,11 +21,9 @@ from nudgeseg.perception.cluster import (
     compensate_camera_motion,
     segment_motion,
 )
+from nudgeseg.perception.morphology import Box
 
-__all__ = ["MotionSegmenter", "DBSCANSegmenter", "Box"]
-
-Box = tuple[slice, slice]
-"""A (rows, cols) crop of the frame."""
+__all__ = ["MotionSegmenter", "DBSCANSegmenter"]
 
 
 @runtime_checkable
@@ -90,14 +88,7 @@ class DBSCANSegmenter:
         shift[:2, 2] = (roi[1].start, roi[0].start)
         crop_homography = None
         if cc.compensate_camera:
-            _, full = compensate_camera_motion(
-                flow,
-                valid=valid,
-                step=cc.homography_step,
-                ransac_threshold_px=cc.ransac_threshold_px,
-                min_inlier_fraction=cc.min_inlier_fraction,
-                identity_tol_px=cc.identity_tol_px,
-            )
+            _, full = compensate_camera_motion(flow, valid=valid, config=cc)
             # The crop's homography: T^-1 H T, T the crop's offset.
             crop_homography = np.linalg.inv(shift) @ full @ shift
         crop = segment_motion(

@@ -33,6 +33,7 @@ from numpy.typing import NDArray
 
 from nudgeseg.perception.checks import check_labels, check_mask
 from nudgeseg.perception.masks import SegmentEvent, mean_iou, warp_labels
+from nudgeseg.perception.morphology import disk, near_segments, open_mask
 
 __all__ = [
     "TerminationConfig",
@@ -41,7 +42,6 @@ __all__ = [
     "unexplained_regions",
     "lost_area",
     "verification_incomplete",
-    "near_segments",
 ]
 
 
@@ -125,30 +125,6 @@ class ConvergenceWindow:
         self.hypotheses = [labels]
 
 
-def _disk(radius: int) -> NDArray[np.uint8]:
-    d = 2 * radius + 1
-    return np.asarray(cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (d, d)), np.uint8)
-
-
-def near_segments(*label_images: NDArray[np.uint16], margin_px: int) -> NDArray[np.bool_]:
-    """Pixels within ``margin_px`` of a segment of any of ``label_images``, (H, W) bool."""
-    shape = label_images[0].shape
-    union = np.zeros(shape, np.uint8)
-    for lab in label_images:
-        union |= (lab > 0).view(np.uint8)
-    out = np.zeros(shape, bool)
-    rows = np.flatnonzero(union.any(axis=1))
-    if rows.size == 0:
-        return out
-    cols = np.flatnonzero(union.any(axis=0))
-    box = (
-        slice(max(int(rows[0]) - margin_px, 0), int(rows[-1]) + margin_px + 1),
-        slice(max(int(cols[0]) - margin_px, 0), int(cols[-1]) + margin_px + 1),
-    )
-    out[box] = cv2.dilate(union[box], _disk(margin_px)) > 0
-    return out
-
-
 def lost_area(lost: NDArray[np.bool_], *label_images: NDArray[np.uint16], margin_px: int) -> int:
     """Area of the solid parts of ``lost`` farther than ``margin_px`` from the segments.
 
@@ -159,8 +135,7 @@ def lost_area(lost: NDArray[np.bool_], *label_images: NDArray[np.uint16], margin
     rest = (lost & ~near_segments(*label_images, margin_px=margin_px)).view(np.uint8)
     if not rest.any():
         return 0
-    opened = cv2.morphologyEx(rest, cv2.MORPH_OPEN, _disk(margin_px // 2))
-    return int(np.count_nonzero(opened))
+    return int(np.count_nonzero(open_mask(rest, margin_px // 2)))
 
 
 def verification_incomplete(
@@ -290,12 +265,9 @@ def unexplained_regions(
     labels = check_labels("labels", labels, shape=pile.shape)
     seg = np.asarray((labels > 0).view(np.uint8))
     if config.unexplained_gap_px > 0:
-        seg = np.asarray(cv2.dilate(seg, _disk(config.unexplained_gap_px)))
+        seg = np.asarray(cv2.dilate(seg, disk(config.unexplained_gap_px)))
     rest = np.asarray((pile & (seg == 0)).view(np.uint8))
-    if config.unexplained_open_radius_px > 0:
-        rest = np.asarray(
-            cv2.morphologyEx(rest, cv2.MORPH_OPEN, _disk(config.unexplained_open_radius_px))
-        )
+    rest = open_mask(rest, config.unexplained_open_radius_px)
     n, comp, stats, _ = cv2.connectedComponentsWithStats(np.ascontiguousarray(rest), connectivity=8)
     order = np.argsort(-stats[1:, cv2.CC_STAT_AREA], kind="stable") + 1
     return [
