@@ -533,6 +533,25 @@ def neighbour_graph(
     if np.count_nonzero(index >= 0) != n:
         raise ValueError("rows and cols must not repeat a lattice point")
 
+    src, dst, dist_all = _lattice_edges(index, magnitude, angle, step, config)
+    order = np.lexsort((dist_all, src))
+    indptr = np.zeros(n + 1, np.int64)
+    np.cumsum(np.bincount(src, minlength=n), out=indptr[1:])
+    return sp.csr_matrix((dist_all[order], dst[order], indptr), shape=(n, n))
+
+
+def _lattice_edges(
+    index: NDArray[np.int64],
+    magnitude: NDArray[np.floating],
+    angle: NDArray[np.floating],
+    step: int,
+    config: ClusterConfig,
+) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.floating]]:
+    """Both directions of every edge of :func:`neighbour_graph`, and the self-loops:
+    (source, target, pixel distance), ``index`` the (gh, gw) lattice of point numbers
+    (-1 = no point)."""
+    gh, gw = index.shape
+    n = int(np.count_nonzero(index >= 0))
     reach = int(np.ceil(config.tau_d / step))
     src_parts = [np.arange(n)]
     dst_parts = [np.arange(n)]
@@ -556,13 +575,7 @@ def neighbour_graph(
             src_parts += [pa[ok], pb[ok]]
             dst_parts += [pb[ok], pa[ok]]
             dist_parts += [np.full(2 * int(ok.sum()), dist)]
-    src = np.concatenate(src_parts)
-    dst = np.concatenate(dst_parts)
-    dist_all = np.concatenate(dist_parts)
-    order = np.lexsort((dist_all, src))
-    indptr = np.zeros(n + 1, np.int64)
-    np.cumsum(np.bincount(src, minlength=n), out=indptr[1:])
-    return sp.csr_matrix((dist_all[order], dst[order], indptr), shape=(n, n))
+    return np.concatenate(src_parts), np.concatenate(dst_parts), np.concatenate(dist_parts)
 
 
 def _dbscan_on_graph(graph: sp.csr_matrix, config: ClusterConfig) -> NDArray[np.intp]:

@@ -32,6 +32,7 @@ from nudgeseg.robot.interface import Frame
 __all__ = [
     "FlowResult",
     "FlowEstimator",
+    "ImageFlowEstimator",
     "DISConfig",
     "DISFlow",
     "OracleFlow",
@@ -186,7 +187,34 @@ class DISConfig:
             )
 
 
-class DISFlow:
+class ImageFlowEstimator:
+    """Base of the backends that see only the frames' images: :meth:`estimate` hands
+    them to :meth:`estimate_images`, which subclasses implement."""
+
+    name = ""
+
+    def estimate(self, reference: Frame, moving: Frame) -> FlowResult:
+        """Flow from ``reference.image`` to ``moving.image`` and its rho.
+
+        Parameters
+        ----------
+        reference : frame i, its image (H, W) uint8.
+        moving : frame j, same image shape.
+
+        Returns
+        -------
+        :class:`FlowResult` with flow (H, W, 2) float32 pixels and rho (H, W) float32.
+        """
+        return self.estimate_images(reference.image, moving.image)
+
+    def estimate_images(
+        self, reference_image: NDArray[np.uint8], moving_image: NDArray[np.uint8]
+    ) -> FlowResult:
+        """As :meth:`estimate`, on bare (H, W) uint8 images."""
+        raise NotImplementedError
+
+
+class DISFlow(ImageFlowEstimator):
     """Classical flow backend: OpenCV's Dense Inverse Search on the grey images.
 
     rho here is a classical stand-in for the paper's learned heteroscedastic aleatoric
@@ -226,20 +254,6 @@ class DISFlow:
         # estimate, and each call must not depend on the last. The stubs lack None.
         flow = self._dis.calc(i0, i1, None)  # type: ignore[call-overload]
         return np.asarray(flow, dtype=np.float32)
-
-    def estimate(self, reference: Frame, moving: Frame) -> FlowResult:
-        """Flow from ``reference.image`` to ``moving.image`` and its rho.
-
-        Parameters
-        ----------
-        reference : frame i, its image (H, W) uint8.
-        moving : frame j, same image shape.
-
-        Returns
-        -------
-        :class:`FlowResult` with flow (H, W, 2) float32 pixels and rho (H, W) float32.
-        """
-        return self.estimate_images(reference.image, moving.image)
 
     def estimate_images(
         self, reference_image: NDArray[np.uint8], moving_image: NDArray[np.uint8]

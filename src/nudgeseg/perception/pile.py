@@ -233,6 +233,28 @@ def _push_direction(
     return np.asarray(np.linalg.eigh(cov)[1][:, -1], np.float64)
 
 
+def _first_nudge(
+    roi: tuple[slice, slice],
+    chosen: NDArray[np.bool_],
+    pile_centroid: NDArray[np.float64],
+    config: PileConfig,
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """N_1 (Eq. (1)) on the chosen blob ``O_kappa`` (``chosen``, a mask of its ``roi``)
+    and the first push direction; also the blob's centroid and hull, (u, v) pixels."""
+    origin = np.array([roi[1].start, roi[0].start], np.float64)
+    vs, us = np.nonzero(chosen)
+    us = us + origin[0]
+    vs = vs + origin[1]
+    blob_centroid = np.array([us.mean(), vs.mean()])
+    chosen_hull = _hull_of_mask(chosen.view(np.uint8)) + origin
+    first_point = _first_point(chosen_hull, blob_centroid)
+    targets = [pile_centroid, blob_centroid]
+    if config.direction_target == "blob":
+        targets.reverse()
+    direction = _push_direction(first_point, targets, us, vs)
+    return first_point, direction, blob_centroid, chosen_hull
+
+
 def find_pile(
     uncertainty: NDArray[np.float32], *, config: PileConfig = PileConfig()
 ) -> PileEstimate:
@@ -301,19 +323,10 @@ def find_pile(
     hull = np.zeros((h, w), np.uint8)
     cv2.fillConvexPoly(hull, np.round(hull_polygon).astype(np.int32), 1)
     pile_centroid = _polygon_centroid(hull_polygon)
-
     roi, chosen = _blob_roi(comp, stats, int(keep[kappa - 1]))
-    origin = np.array([roi[1].start, roi[0].start], np.float64)
-    vs, us = np.nonzero(chosen)
-    us = us + origin[0]
-    vs = vs + origin[1]
-    blob_centroid = np.array([us.mean(), vs.mean()])
-    chosen_hull = _hull_of_mask(chosen.view(np.uint8)) + origin
-    first_point = _first_point(chosen_hull, blob_centroid)
-    targets = [pile_centroid, blob_centroid]
-    if config.direction_target == "blob":
-        targets.reverse()
-    direction = _push_direction(first_point, targets, us, vs)
+    first_point, direction, blob_centroid, chosen_hull = _first_nudge(
+        roi, chosen, pile_centroid, config
+    )
     return PileEstimate(
         blobs=blobs,
         hull=hull.astype(bool),

@@ -279,7 +279,8 @@ def choose_nudge(
     config = config if config is not None else PolicyConfig()
     if config.kind not in _DECIDERS:
         raise ValueError(f"choose_nudge knows {sorted(_DECIDERS)}, not kind {config.kind!r}")
-    return _DECIDERS[config.kind](flow, labels, valid, config, np.random.default_rng(rng))
+    stats = _nudgeable(flow, labels, valid, config)
+    return _DECIDERS[config.kind](stats, labels, config, np.random.default_rng(rng))
 
 
 def _nudgeable(
@@ -323,14 +324,12 @@ def _decision(
 
 
 def _eigen(
-    flow: NDArray[np.floating],
+    stats: list[ClusterStats],
     labels: NDArray[np.uint16],
-    valid: NDArray[np.bool_] | None,
     config: PolicyConfig,
     gen: np.random.Generator,
 ) -> NudgeDecision:
     """The paper's policy (Sec. II-B-1): second largest κ along v_min, else largest κ."""
-    stats = _nudgeable(flow, labels, valid, config)
     vs, us = np.nonzero(labels > 0)
     pile_centre = np.array([us.mean(), vs.mean()])
     order = sorted(stats, key=lambda st: st.kappa, reverse=True)
@@ -347,28 +346,20 @@ def _eigen(
 
 
 def _random(
-    flow: NDArray[np.floating],
+    stats: list[ClusterStats],
     labels: NDArray[np.uint16],
-    valid: NDArray[np.bool_] | None,
     config: PolicyConfig,
     gen: np.random.Generator,
 ) -> NudgeDecision:
     """Ablation: a uniformly random segment pushed in a uniformly random direction."""
-    stats = _nudgeable(flow, labels, valid, config)
     s = stats[int(gen.integers(len(stats)))]
     angle = float(gen.uniform(0.0, 2.0 * np.pi))
     return _decision(s, np.array([np.cos(angle), np.sin(angle)]), labels, "random", config)
 
 
+#: A rule that picks a nudge among the nudgeable segments' statistics.
 _Decider = Callable[
-    [
-        NDArray[np.floating],
-        NDArray[np.uint16],
-        NDArray[np.bool_] | None,
-        PolicyConfig,
-        np.random.Generator,
-    ],
-    NudgeDecision,
+    [list[ClusterStats], NDArray[np.uint16], PolicyConfig, np.random.Generator], NudgeDecision
 ]
 _DECIDERS: dict[str, _Decider] = {"eigen": _eigen, "random": _random}
 
@@ -427,7 +418,7 @@ class _ConfiguredPolicy:
         """:func:`choose_nudge` with this policy's rule; :func:`retry_from_pile` if no
         segment can be nudged (label 0, reason ``"no_segment_pile_retry"``)."""
         try:
-            return _DECIDERS[self.name](view.flow, view.labels, view.flow_valid, self.config, rng)
+            stats = _nudgeable(view.flow, view.labels, view.flow_valid, self.config)
         except NoSegmentError:
             point, direction = retry_from_pile(
                 view.pile, rng, offset_px=self.config.boundary_offset_px
@@ -440,6 +431,7 @@ class _ConfiguredPolicy:
                 reason="no_segment_pile_retry",
                 distance_m=self.config.distance_m,
             )
+        return _DECIDERS[self.name](stats, view.labels, self.config, rng)
 
 
 class EigenPolicy(_ConfiguredPolicy):
