@@ -84,3 +84,21 @@ def test_choices_are_the_registries_keys(capsys: pytest.CaptureFixture[str]) -> 
             _parse(*argv)
         assert exit_info.value.code == 2
         assert f"invalid choice: '{bad}'" in capsys.readouterr().err
+
+
+def test_run_takes_the_paper_its_additions_and_the_policy() -> None:
+    from nudgeseg.perception.loop import ADDITIONS
+    from nudgeseg.perception.policy import POLICIES
+
+    method = configs_from_args(_parse("run", "--out", "x", "--paper", "--max-nudges", "7"))[1]
+    assert method == dataclasses.replace(NudgeSegConfig.paper(), max_nudges=7)
+    two = list(ADDITIONS)[:2]
+    argv = ["run", "--out", "x", "--without", two[0], "--without", two[1]]
+    assert configs_from_args(_parse(*argv))[1] == NudgeSegConfig().without(*two)
+    for kind in POLICIES:
+        method = configs_from_args(_parse("demo", "--policy", kind))[1]
+        assert method.policy.kind == kind
+    with pytest.raises(SystemExit):
+        _parse("run", "--out", "x", "--without", "no-such-step")
+    with pytest.raises(SystemExit):
+        _parse("eval", "--sequence", "rocks", "--out", "x", "--paper")

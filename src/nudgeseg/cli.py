@@ -175,7 +175,7 @@ def build_parser() -> argparse.ArgumentParser:
             choices=tuple(FLOW_BACKENDS),
             help="flow backend: dis (default), pwc (learned) or oracle (ground truth)",
         )
-        add_method_args(p)
+        add_method_args(p, variants=True)
         if name == "run":
             p.add_argument("--out", required=True, help="output folder")
         else:

@@ -58,9 +58,38 @@ def add_world_args(parser: Any, *, sensor: bool = True) -> None:
     parser.add_argument("--blur", type=float, default=0.0, help="motion blur length, pixels")
 
 
-def add_method_args(parser: Any, *, budget_help: str = "nudge budget") -> None:
-    """Add NudgeSeg's options: ``--max-nudges`` (default: the config's)."""
+def add_method_args(
+    parser: Any, *, budget_help: str = "nudge budget", variants: bool = False
+) -> None:
+    """Add NudgeSeg's options: ``--max-nudges`` (default: the config's) and, with
+    ``variants``, the method's variants: ``--paper`` (the method as printed),
+    ``--without ADDITION`` (repeatable) and ``--policy``, their choices the registries'
+    keys. ``eval`` has no variants: its methods are the variants."""
     parser.add_argument("--max-nudges", type=int, default=None, help=budget_help)
+    if not variants:
+        return
+    from nudgeseg.perception.loop import ADDITIONS
+    from nudgeseg.perception.policy import POLICIES
+
+    parser.add_argument(
+        "--paper",
+        action="store_true",
+        help="the method as printed: every addition beyond the paper off",
+    )
+    parser.add_argument(
+        "--without",
+        action="append",
+        default=None,
+        choices=tuple(ADDITIONS),
+        metavar="ADDITION",
+        help=f"switch off one addition beyond the paper (repeatable): {', '.join(ADDITIONS)}",
+    )
+    parser.add_argument(
+        "--policy",
+        default=None,
+        choices=tuple(POLICIES),
+        help="nudging policy (default: the config's, eigen, the paper's)",
+    )
 
 
 def world_config_from_args(args: argparse.Namespace) -> WorldConfig:
@@ -88,7 +117,9 @@ def world_config_from_args(args: argparse.Namespace) -> WorldConfig:
 
 
 def method_config_from_args(args: argparse.Namespace) -> NudgeSegConfig:
-    """NudgeSeg's default config with the options :func:`add_method_args` added.
+    """NudgeSeg's config with the options :func:`add_method_args` added: the default
+    (or, with ``--paper``, the method as printed), less the ``--without`` additions,
+    with ``--policy`` and ``--max-nudges``.
 
     Raises
     ------
@@ -97,10 +128,15 @@ def method_config_from_args(args: argparse.Namespace) -> NudgeSegConfig:
     """
     from nudgeseg.perception.loop import NudgeSegConfig
 
-    method = NudgeSegConfig()
-    budget = vars(args).get("max_nudges")
-    if budget is not None:
-        method = dataclasses.replace(method, max_nudges=budget)
+    given = vars(args)
+    method = NudgeSegConfig.paper() if given.get("paper") else NudgeSegConfig()
+    method = method.without(*(given.get("without") or ()))
+    if given.get("policy") is not None:
+        method = dataclasses.replace(
+            method, policy=dataclasses.replace(method.policy, kind=given["policy"])
+        )
+    if given.get("max_nudges") is not None:
+        method = dataclasses.replace(method, max_nudges=given["max_nudges"])
     return method
 
 
