@@ -84,7 +84,7 @@ def test_two_blobs_moving_apart_become_two_segments_and_background_none() -> Non
 def test_labels_are_ordered_by_area_and_small_segments_dropped() -> None:
     big, small, tiny = disc((80, 120), 50), disc((240, 120), 25), disc((240, 30), 6)
     flow = polar_flow(big, 4.0, 30.0) + polar_flow(small, 4.0, -90.0) + polar_flow(tiny, 4, 90)
-    labels = cluster_flow(flow, config=ClusterConfig(min_segment_area=200))
+    labels = cluster_flow(flow, min_area_px=200)
     assert labels.max() == 2
     assert labels[120, 80] == 1 and labels[120, 240] == 2
     assert not labels[tiny].any()

@@ -7,6 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
+from nudgeseg.perception import masks
 from nudgeseg.perception.masks import (
     MaskConfig,
     MotionEvidence,
@@ -17,16 +18,29 @@ from nudgeseg.perception.masks import (
     mean_iou,
     merge_by_motion,
     overlap_matrix,
-    refine,
-    refine_hypothesis,
-    regularize,
     relabel_sequential,
     warp_flow,
     warp_labels,
 )
 
 H, W = 100, 140
-CFG = MaskConfig(tau_h=0.5, min_area_px=50, open_radius_px=2)
+CFG = MaskConfig(tau_h=0.5, open_radius_px=2)
+AREA = 50  # the smallest object of these small test frames, pixels
+
+
+def refine_hypothesis(*args, **kwargs):  # type: ignore[no-untyped-def]
+    kwargs.setdefault("min_area_px", AREA)
+    return masks.refine_hypothesis(*args, **kwargs)
+
+
+def refine(*args, **kwargs):  # type: ignore[no-untyped-def]
+    kwargs.setdefault("min_area_px", AREA)
+    return masks.refine(*args, **kwargs)
+
+
+def regularize(*args, **kwargs):  # type: ignore[no-untyped-def]
+    kwargs.setdefault("min_area_px", AREA)
+    return masks.regularize(*args, **kwargs)
 
 
 def _box(r0: int, r1: int, c0: int, c1: int) -> np.ndarray:
@@ -432,7 +446,7 @@ def test_regularize_fills_holes_drops_specks_and_keeps_order() -> None:
     assert out.events[0].area == int((out.labels == 1).sum())
     # A hole that another segment fills is that segment's, not the surrounding one's.
     inner = _labels(big & ~hole, hole)
-    kept = regularize(_created(inner), config=MaskConfig(min_area_px=10, smooth_radius_px=0))
+    kept = regularize(_created(inner), config=MaskConfig(smooth_radius_px=0), min_area_px=10)
     assert (kept.labels[hole] == 2).all()
     # Switched off (as in the paper), the hypothesis passes unchanged.
     off = regularize(_created(labels), config=dataclasses.replace(CFG, regularize=False))

@@ -17,6 +17,12 @@ from nudgeseg.perception.policy import (
 H, W = 120, 200
 
 
+def _choose(*args, **kwargs):  # type: ignore[no-untyped-def]
+    """choose_nudge for the 20 x 20 px clusters of these tests (smaller than an object)."""
+    kwargs.setdefault("min_area_px", 100)
+    return choose_nudge(*args, **kwargs)
+
+
 def _unit(angle_deg: float) -> np.ndarray:
     a = np.deg2rad(angle_deg)
     return np.array([np.cos(a), np.sin(a)])
@@ -110,7 +116,7 @@ def test_constant_flow_has_kappa_one_not_nan() -> None:
 def test_policy_picks_second_largest_kappa_along_v_min_into_pile() -> None:
     flow, labels = _three_clusters()
     config = PolicyConfig(tau_kappa=1.5, boundary_offset_px=5.0)
-    d = choose_nudge(flow, labels, config=config, rng=0)
+    d = _choose(flow, labels, config=config, rng=0)
     assert d.label == 2
     assert d.reason == "second_largest_kappa"
     assert d.kappa == pytest.approx(4.0, rel=1e-4)
@@ -133,7 +139,7 @@ def test_policy_picks_second_largest_kappa_along_v_min_into_pile() -> None:
 
 def test_policy_falls_back_to_largest_kappa_when_kappa_star_is_noise() -> None:
     flow, labels = _three_clusters(kappa_2=1.21, kappa_3=1.44)
-    d = choose_nudge(flow, labels, config=PolicyConfig(tau_kappa=1.5), rng=0)
+    d = _choose(flow, labels, config=PolicyConfig(tau_kappa=1.5), rng=0)
     assert d.label == 1
     assert d.reason == "largest_kappa_fallback"
     assert d.kappa == pytest.approx(16.0, rel=1e-4)
@@ -145,7 +151,7 @@ def test_policy_falls_back_to_largest_kappa_when_kappa_star_is_noise() -> None:
 def test_policy_with_a_single_cluster_nudges_it() -> None:
     flow, labels = _three_clusters()
     labels[labels != 1] = 0
-    d = choose_nudge(flow, labels, config=PolicyConfig(), rng=0)
+    d = _choose(flow, labels, config=PolicyConfig(), rng=0)
     assert (d.label, d.reason) == (1, "single_cluster")
     np.testing.assert_allclose(np.linalg.norm(d.direction_px), 1.0)
 
@@ -153,21 +159,21 @@ def test_policy_with_a_single_cluster_nudges_it() -> None:
 def test_random_policy_is_reproducible_and_uniform_over_clusters() -> None:
     flow, labels = _three_clusters()
     config = PolicyConfig(kind="random")
-    a = choose_nudge(flow, labels, config=config, rng=7)
-    b = choose_nudge(flow, labels, config=config, rng=np.random.default_rng(7))
+    a = _choose(flow, labels, config=config, rng=7)
+    b = _choose(flow, labels, config=config, rng=np.random.default_rng(7))
     assert a.label == b.label and a.reason == "random"
     np.testing.assert_array_equal(a.direction_px, b.direction_px)
     rng = np.random.default_rng(1)
-    chosen = {choose_nudge(flow, labels, config=config, rng=rng).label for _ in range(40)}
+    chosen = {_choose(flow, labels, config=config, rng=rng).label for _ in range(40)}
     assert chosen == {1, 2, 3}
 
 
 def test_small_segments_are_not_nudged() -> None:
     flow, labels = _three_clusters()
     with pytest.raises(NoSegmentError):
-        choose_nudge(flow, labels, config=PolicyConfig(min_area_px=1000))
+        _choose(flow, labels, min_area_px=1000)
     with pytest.raises(NoSegmentError):
-        choose_nudge(flow, np.zeros_like(labels))
+        _choose(flow, np.zeros_like(labels))
 
 
 def test_boundary_point_of_a_square() -> None:
@@ -190,7 +196,7 @@ def test_boundary_point_of_a_square() -> None:
 def test_bad_inputs_name_the_argument(flow_fn, labels_fn, name) -> None:  # type: ignore[no-untyped-def]
     flow, labels = _three_clusters()
     with pytest.raises(ValueError, match=name):
-        choose_nudge(flow_fn(flow), labels_fn(labels))
+        _choose(flow_fn(flow), labels_fn(labels))
     with pytest.raises(ValueError, match=name):
         cluster_statistics(flow_fn(flow), labels_fn(labels))
 

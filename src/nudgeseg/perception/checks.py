@@ -1,4 +1,4 @@
-"""Input validation shared by the perception modules.
+"""Input validation and the conventions shared by the perception modules.
 
 Every validator takes the argument's name first so that the ``ValueError`` it raises
 names the argument the caller got wrong, and returns the array in the dtype the
@@ -13,6 +13,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 __all__ = [
+    "MIN_OBJECT_AREA_PX",
     "check_image",
     "check_flow",
     "check_labels",
@@ -20,6 +21,16 @@ __all__ = [
     "check_map",
     "check_same_shape",
 ]
+
+
+#: The smallest object the method segments, pixels: motion clusters, segments and
+#: split-off parts of segments below it are dropped, and a verification push that loses
+#: its flow over this much of the pile lost an object's worth. The rocks and grass
+#: objects show >= ~1100 px at 800 x 600 (10th percentile); fragments of flow noise are
+#: smaller, and each one kept costs a whole object's IoU when it holds its match. The
+#: method's value is :attr:`nudgeseg.perception.loop.NudgeSegConfig.min_object_area_px`;
+#: this is the default of the functions that take it.
+MIN_OBJECT_AREA_PX = 800
 
 
 def _describe(value: Any) -> str:

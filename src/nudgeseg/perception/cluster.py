@@ -33,7 +33,13 @@ from numpy.typing import NDArray
 from sklearn.cluster import DBSCAN
 
 from nudgeseg.perception.affine import MIN_SAMPLES, AffineMotion
-from nudgeseg.perception.checks import check_flow, check_image, check_labels, check_mask
+from nudgeseg.perception.checks import (
+    MIN_OBJECT_AREA_PX,
+    check_flow,
+    check_image,
+    check_labels,
+    check_mask,
+)
 from nudgeseg.perception.flow import warp_by_flow
 from nudgeseg.perception.morphology import disk, fill_holes, open_mask, segment_windows
 
@@ -60,7 +66,6 @@ class ClusterConfig:
     min_samples: int = 8  # DBSCAN core-point neighbourhood size, the point itself included
     grid_step: int = 4  # subsampling stride of the clustered grid, pixels
     min_motion_px: float = 1.0  # residual flow magnitude below which a pixel is static, pixels
-    min_segment_area: int = 800  # smallest segment kept at full resolution (see MaskConfig), px
     compensate_camera: bool = True  # remove the table-plane homography before clustering
     homography_step: int = 12  # stride of the flow correspondences fed to RANSAC, pixels
     ransac_threshold_px: float = 1.0  # RANSAC reprojection threshold for the homography, pixels
@@ -115,7 +120,6 @@ class ClusterConfig:
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         for name in (
-            "min_segment_area",
             "open_radius_px",
             "refine_band_px",
             "patch_radius_px",
@@ -607,7 +611,7 @@ def _relabel_by_area(labels: NDArray[np.uint16], min_area: int) -> NDArray[np.ui
 
 
 def _cluster_moving(
-    flow: NDArray[np.float32], moving: NDArray[np.bool_], config: ClusterConfig
+    flow: NDArray[np.float32], moving: NDArray[np.bool_], config: ClusterConfig, min_area: int
 ) -> NDArray[np.uint16]:
     """Cluster the ``moving`` pixels of ``flow`` on the grid and label them at full res."""
     h, w = moving.shape
@@ -640,7 +644,7 @@ def _cluster_moving(
         pad = ((0, max(0, h - full.shape[0])), (0, max(0, w - full.shape[1])))
         full = np.pad(full, pad, mode="edge")[:h, :w]
     full = full * moving
-    return _relabel_by_area(full, config.min_segment_area)
+    return _relabel_by_area(full, min_area)
 
 
 def cluster_flow(
@@ -648,6 +652,7 @@ def cluster_flow(
     *,
     valid: NDArray[np.bool_] | None = None,
     config: ClusterConfig = ClusterConfig(),
+    min_area_px: int = MIN_OBJECT_AREA_PX,
 ) -> NDArray[np.uint16]:
     """Segment a flow field into rigidly moving parts with DBSCAN (Sec. II-B).
 
@@ -657,7 +662,7 @@ def cluster_flow(
     ``[x, M, A]`` and two points are neighbours iff Eqs. (2)-(4) all hold (see
     :func:`neighbour_graph`). DBSCAN (``sklearn.cluster.DBSCAN``, precomputed sparse
     graph) gives clusters; its noise points are dropped. Labels are brought back to full
-    resolution on the moving pixels, segments smaller than ``min_segment_area`` are
+    resolution on the moving pixels, segments smaller than ``min_area_px`` are
     dropped, and the rest are numbered 1..K by decreasing area. This function sees no
     images, so no halo removal happens here; use :func:`segment_motion` for that.
 
@@ -679,7 +684,7 @@ def cluster_flow(
     moving = _magnitude_at_least(flow, config.min_motion_px)
     if valid is not None:
         moving &= valid
-    return _cluster_moving(flow, moving, config)
+    return _cluster_moving(flow, moving, config, min_area_px)
 
 
 def _split_disconnected(labels: NDArray[np.uint16], min_area: int) -> NDArray[np.uint16]:
@@ -705,7 +710,7 @@ def _split_disconnected(labels: NDArray[np.uint16], min_area: int) -> NDArray[np
 
 # --------------------------------------------------------------------------- affine split
 
-#: A further motion of a cluster must hold at least this many times ``min_segment_area``
+#: A further motion of a cluster must hold at least this many times ``min_area_px``
 #: of grid samples' pixels: a band of blended flow along an edge is not a part.
 _SOLID_PART_FACTOR = 2
 
@@ -726,7 +731,7 @@ def _grid_samples(
 
 
 def _cluster_motions(
-    src: NDArray[np.float32], dst: NDArray[np.float32], config: ClusterConfig
+    src: NDArray[np.float32], dst: NDArray[np.float32], config: ClusterConfig, min_area: int
 ) -> list[AffineMotion]:
     """Up to ``max_motions`` affine motions of a cluster's samples, found one by one by
     RANSAC on the samples that the motions so far leave unexplained."""
@@ -744,13 +749,13 @@ def _cluster_motions(
             # blended flow along an edge) and must differ from the motions found.
             sel = src[free][inl]
             gap = min(float(np.median(motion.gap_at(m, sel))) for m in motions)
-            solid = _SOLID_PART_FACTOR * config.min_segment_area
+            solid = _SOLID_PART_FACTOR * min_area
             if inl.sum() * s2 < solid or gap < config.split_gap_px:
                 break
         motions.append(motion)
         idx = np.flatnonzero(free)
         free[idx[inl]] = False
-        if free.sum() * s2 < config.min_segment_area or free.mean() <= config.split_fraction:
+        if free.sum() * s2 < min_area or free.mean() <= config.split_fraction:
             break
     return motions
 
@@ -777,7 +782,7 @@ def _best_motion(
 
 
 def _split_by_affine(
-    flow: NDArray[np.float32], labels: NDArray[np.uint16], config: ClusterConfig
+    flow: NDArray[np.float32], labels: NDArray[np.uint16], config: ClusterConfig, min_area: int
 ) -> NDArray[np.uint16]:
     """Split clusters whose flow is several affine motions into one segment per motion.
 
@@ -789,7 +794,7 @@ def _split_by_affine(
     a second motion is fitted to them, and so on up to ``max_motions``. Every pixel of
     the cluster then goes to the motion that explains its flow best (smoothed by a
     median filter of radius ``split_smooth_radius_px``, so that the blended band splits
-    at its middle), and each resulting part of at least ``min_segment_area`` becomes a
+    at its middle), and each resulting part of at least ``min_area_px`` becomes a
     cluster of its own. A single body whose flow is not affine (a rock rolling over)
     may be cut too; the loop merges such parts again when their motions agree where
     they meet (:func:`nudgeseg.perception.masks.merge_by_motion`).
@@ -798,7 +803,8 @@ def _split_by_affine(
     nxt = 1
     for k, box in segment_windows(labels):
         seg = labels[box] == k
-        motions = _cluster_motions(*_grid_samples(flow, seg, box, config.grid_step), config)
+        samples = _grid_samples(flow, seg, box, config.grid_step)
+        motions = _cluster_motions(*samples, config, min_area)
         if len(motions) <= 1:
             out[box][seg] = nxt
             nxt += 1
@@ -808,10 +814,10 @@ def _split_by_affine(
             n, comp = cv2.connectedComponents((choice == m).view(np.uint8), connectivity=8)
             for i in range(1, n):
                 part = comp == i
-                if np.count_nonzero(part) >= config.min_segment_area:
+                if np.count_nonzero(part) >= min_area:
                     out[box][part] = nxt
                     nxt += 1
-    return _relabel_by_area(out, config.min_segment_area)
+    return _relabel_by_area(out, min_area)
 
 
 # --------------------------------------------------------------------------- refinement
@@ -881,6 +887,7 @@ def _refine(
     labels: NDArray[np.uint16],
     background: tuple[NDArray[np.uint8], NDArray[np.float32]],
     config: ClusterConfig,
+    min_area: int,
 ) -> NDArray[np.uint16]:
     """:func:`refine_segments` without the checks, given the table's errors."""
     h, w = ref.shape
@@ -913,7 +920,7 @@ def _refine(
         better = region & (e_k < best_err[roi])
         best_err[roi][better] = e_k[better]
         best_lab[roi][better] = k
-    return _relabel_by_area(best_lab, config.min_segment_area)
+    return _relabel_by_area(best_lab, min_area)
 
 
 def refine_segments(
@@ -924,6 +931,7 @@ def refine_segments(
     *,
     background_flow: NDArray[np.float32] | None = None,
     config: ClusterConfig = ClusterConfig(),
+    min_area_px: int = MIN_OBJECT_AREA_PX,
 ) -> NDArray[np.uint16]:
     """Move each segment's edge onto the object's edge by motion competition.
 
@@ -949,7 +957,7 @@ def refine_segments(
 
     Returns
     -------
-    (H, W) uint16 refined labels, segments below ``min_segment_area`` dropped,
+    (H, W) uint16 refined labels, segments below ``min_area_px`` dropped,
     renumbered 1..K by decreasing area.
     """
     ref = check_image("reference_image", reference_image)
@@ -959,7 +967,7 @@ def refine_segments(
     if background_flow is not None:
         background_flow = check_flow("background_flow", background_flow, ref.shape)
     background = _background_error(ref, mov, background_flow, config.patch_radius_px)
-    return _refine(ref, mov, flow, labels, background, config)
+    return _refine(ref, mov, flow, labels, background, config, min_area_px)
 
 
 # --------------------------------------------------------------------------- pipeline
@@ -973,6 +981,7 @@ def segment_motion(
     valid: NDArray[np.bool_] | None = None,
     homography: NDArray[np.float64] | None = None,
     config: ClusterConfig = ClusterConfig(),
+    min_area_px: int = MIN_OBJECT_AREA_PX,
 ) -> MotionSegmentation:
     """Camera compensation, motion mask, clustering and refinement (Sec. II-B).
 
@@ -1020,13 +1029,13 @@ def segment_motion(
         else None
     )
     moving = _motion_mask(ref, mov, flow, residual, background, valid, config)
-    labels = _cluster_moving(residual, moving, config)
+    labels = _cluster_moving(residual, moving, config, min_area_px)
     if config.max_motions > 1 and labels.any():
-        labels = _split_by_affine(residual, labels, config)
+        labels = _split_by_affine(residual, labels, config, min_area_px)
     if background is not None and config.refine_band_px > 0 and labels.any():
-        labels = _refine(ref, mov, flow, labels, background, config)
+        labels = _refine(ref, mov, flow, labels, background, config, min_area_px)
     if config.split_disconnected and labels.any():
-        labels = _split_disconnected(labels, config.min_segment_area)
+        labels = _split_disconnected(labels, min_area_px)
     return MotionSegmentation(
         labels=labels, moving=moving, residual_flow=residual, homography=homography
     )

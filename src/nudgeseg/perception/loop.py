@@ -46,6 +46,7 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from nudgeseg.perception.checks import MIN_OBJECT_AREA_PX
 from nudgeseg.perception.cluster import ClusterConfig, MotionSegmentation
 from nudgeseg.perception.flow import FlowEstimator, FlowResult
 from nudgeseg.perception.masks import (
@@ -105,6 +106,9 @@ class NudgeSegConfig:
     policy: PolicyConfig = field(default_factory=PolicyConfig)  # Sec. II-B-1
     masks: MaskConfig = field(default_factory=MaskConfig)  # Algorithm 1
     termination: TerminationConfig = field(default_factory=TerminationConfig)  # Sec. II-C
+    # The smallest object, pixels (see nudgeseg.perception.checks.MIN_OBJECT_AREA_PX):
+    # smaller clusters, segments and split-off parts go, smaller segments are not nudged.
+    min_object_area_px: int = MIN_OBJECT_AREA_PX
     # Active-step camera motion, camera frame (x right, y down, z forward), metres.
     camera_translation_m: tuple[float, float, float] = (0.03, 0.0, 0.0)
     # Push lengths count from first contact. 5 mm moves the pushed rock 5-7 mm
@@ -172,6 +176,8 @@ class NudgeSegConfig:
         for name in ("first_nudge_distance_m", "large_nudge_distance_m"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        if self.min_object_area_px < 1:
+            raise ValueError(f"min_object_area_px must be >= 1, got {self.min_object_area_px}")
         for name in ("roi_margin_px", "propagation_margin_px"):
             value = getattr(self, name)
             if value is not None and value < 0:
@@ -560,8 +566,9 @@ class _Run:
             flow=motion_j,
             flow_valid=motion_valid,
             step=len(self.steps),
+            min_area_px=cfg.min_object_area_px,
         )
-        refinement = regularize(refinement, config=cfg.masks)
+        refinement = regularize(refinement, config=cfg.masks, min_area_px=cfg.min_object_area_px)
         refinement, self.evidence = merge_by_motion(
             refinement,
             motion_j,
@@ -611,7 +618,7 @@ class _Run:
         return verification_incomplete(
             p.refinement.events,
             p.lost_px,
-            min_area_px=self.cfg.masks.min_area_px,
+            min_area_px=self.cfg.min_object_area_px,
             config=self.cfg.termination,
         )
 
@@ -669,6 +676,7 @@ class _Run:
                 self.last.policy_valid,
                 self.pile_estimate,
                 len(self.steps),
+                self.cfg.min_object_area_px,
             )
             d = self.policy.choose(view, self.rng)
             nudge = _Nudge(
@@ -796,7 +804,8 @@ def run_nudgeseg(
     policy : picks the interactive nudges; default the registered policy
         ``config.policy.kind`` (:func:`~nudgeseg.perception.policy.make_policy`).
     segmenter : motion segmentation of each nudge; default
-        :class:`~nudgeseg.perception.segmenter.DBSCANSegmenter` with ``config.cluster``.
+        :class:`~nudgeseg.perception.segmenter.DBSCANSegmenter` with ``config.cluster``
+        and ``config.min_object_area_px``.
 
     Returns
     -------
@@ -812,7 +821,9 @@ def run_nudgeseg(
         cfg,
         hooks or LoopHooks(),
         policy if policy is not None else make_policy(cfg.policy),
-        segmenter if segmenter is not None else DBSCANSegmenter(cfg.cluster),
+        segmenter
+        if segmenter is not None
+        else DBSCANSegmenter(cfg.cluster, min_area_px=cfg.min_object_area_px),
         np.random.default_rng(seed),
     )
     if not run.active_phase():

@@ -84,7 +84,7 @@ from scipy import ndimage
 from scipy.optimize import linear_sum_assignment
 
 from nudgeseg.perception.affine import MIN_SAMPLES, AffineMotion
-from nudgeseg.perception.checks import check_flow, check_labels, check_mask
+from nudgeseg.perception.checks import MIN_OBJECT_AREA_PX, check_flow, check_labels, check_mask
 from nudgeseg.perception.morphology import (
     bounding_box,
     disk,
@@ -122,10 +122,6 @@ class MaskConfig:
     """Knobs of mask propagation and refinement (Sec. II-B-2, Algorithm 1)."""
 
     tau_h: float = 0.5  # τ_H, match threshold on |A ∩ B| / min(|A|, |B|), in (0, 1)
-    # Segments and split-off remainders smaller than this go, px. The rocks and grass
-    # objects show >= ~1100 px at 800 x 600 (10th percentile); fragments of flow noise
-    # are smaller, and each one kept costs a whole object's IoU when it holds its match.
-    min_area_px: int = 800
     open_radius_px: int = 3  # opening of remainders: slivers thinner than ~2r+1 px go
     close_radius_px: int = 1  # hole filling after forward splatting in warp_labels, px
     same_motion_px: float = 1.0  # a remainder moved with a cluster if their median flows
@@ -158,8 +154,6 @@ class MaskConfig:
     def __post_init__(self) -> None:
         if not 0.0 < self.tau_h < 1.0:
             raise ValueError(f"tau_h must be in (0, 1), got {self.tau_h}")
-        if self.min_area_px < 1:
-            raise ValueError(f"min_area_px must be >= 1, got {self.min_area_px}")
         if self.open_radius_px < 0 or self.close_radius_px < 0:
             raise ValueError("open_radius_px and close_radius_px must be >= 0")
         if self.same_motion_px < 0 or self.same_motion_rel < 0:
@@ -499,6 +493,7 @@ def refine_hypothesis(
     flow: NDArray[np.floating] | None = None,
     flow_valid: NDArray[np.bool_] | None = None,
     step: int = -1,
+    min_area_px: int = MIN_OBJECT_AREA_PX,
 ) -> Refinement:
     """Algorithm 1: merge the propagated hypothesis ``Ĥ_j`` with the clusters of nudge ``j``.
 
@@ -514,6 +509,7 @@ def refine_hypothesis(
         segment moved with its cluster. Without it, none did.
     flow_valid : optional (H, W) bool, where ``flow`` is defined.
     step : step index written into the events.
+    min_area_px : segments and split-off remainders smaller than this go, pixels.
 
     Returns
     -------
@@ -527,6 +523,8 @@ def refine_hypothesis(
         flow = check_flow("flow", flow, shape=prop.shape)
     if flow_valid is not None:
         flow_valid = check_mask("flow_valid", flow_valid, shape=prop.shape)
+    if min_area_px < 1:
+        raise ValueError(f"min_area_px must be >= 1, got {min_area_px}")
     # Everything happens where the segments and clusters are: work on their bounding
     # box (all the mask operations below cost the area they run on).
     out = np.zeros(prop.shape, dtype=np.uint16)
@@ -540,6 +538,7 @@ def refine_hypothesis(
         None if flow is None else flow[box],
         None if flow_valid is None else flow_valid[box],
         step,
+        min_area_px,
     )
     out[box] = labels
     return Refinement(labels=out, events=events)
@@ -552,9 +551,10 @@ def _refine_in_box(
     flow: NDArray[np.floating] | None,
     flow_valid: NDArray[np.bool_] | None,
     step: int,
+    min_area: int,
 ) -> tuple[NDArray[np.uint16], tuple[SegmentEvent, ...]]:
     """Algorithm 1 proper, on a crop that holds every segment and cluster."""
-    clus_area = {k: a for k, a in _areas(clus).items() if a >= cfg.min_area_px}
+    clus_area = {k: a for k, a in _areas(clus).items() if a >= min_area}
     prop_area = _areas(prop)
     inter = _intersections(clus, prop)
     claimed = np.isin(clus, list(clus_area)) if clus_area else np.zeros(prop.shape, bool)
@@ -566,11 +566,11 @@ def _refine_in_box(
             matches[c].append(p)
     pieces: list[_Piece] = []
     for c in sorted(clus_area):
-        pieces += _cluster_pieces(c, clus == c, sorted(matches[c]), prop, inter, cfg)
+        pieces += _cluster_pieces(c, clus == c, sorted(matches[c]), prop, inter, cfg, min_area)
     if not cfg.moved_with:
         flow = None
-    extra = _uncovered(prop, pieces, claimed, sorted(prop_area), cfg, flow, flow_valid)
-    return _paint(_entries(pieces, extra), prop.shape, cfg.min_area_px, step)
+    extra = _uncovered(prop, pieces, claimed, sorted(prop_area), cfg, min_area, flow, flow_valid)
+    return _paint(_entries(pieces, extra), prop.shape, min_area, step)
 
 
 def _cluster_pieces(
@@ -580,6 +580,7 @@ def _cluster_pieces(
     prop: NDArray[np.uint16],
     inter: dict[tuple[int, int], int],
     cfg: MaskConfig,
+    min_area: int,
 ) -> list[_Piece]:
     """The pieces of cluster ``c`` (mask ``cmask``) and the segments they update, given
     the segments ``ps`` it matches: one piece, or one per owner if it is divided."""
@@ -596,8 +597,8 @@ def _cluster_pieces(
         for (cc, q), n in inter.items()
         if cc == c
         and q not in ps
-        and n >= cfg.min_area_px
-        and _pieces(cmask & (prop == q), min_area=cfg.min_area_px, open_radius=cfg.open_radius_px)
+        and n >= min_area
+        and _pieces(cmask & (prop == q), min_area=min_area, open_radius=cfg.open_radius_px)
     ]
     owners = ps + sorted(solid)
     if len(owners) <= 1:
@@ -621,6 +622,7 @@ def _uncovered(
     claimed: NDArray[np.bool_],
     segments: list[int],
     cfg: MaskConfig,
+    min_area: int,
     flow: NDArray[np.floating] | None,
     flow_valid: NDArray[np.bool_] | None,
 ) -> list[tuple[NDArray[np.bool_], int, Action]]:
@@ -637,14 +639,14 @@ def _uncovered(
         if flow is not None:
             own = [q[0] for q in pieces if q[1] == p]
             _join_moved_with(rest, own, flow, flow_valid, cfg)
-        for piece in _pieces(rest, min_area=cfg.min_area_px, open_radius=cfg.open_radius_px):
+        for piece in _pieces(rest, min_area=min_area, open_radius=cfg.open_radius_px):
             extra.append((piece, p, "split"))
     # Propagated segments no cluster matched: memory, minus what clusters now claim.
     for p in segments:
         if p in matched_parents:
             continue
         kept = (prop == p) & ~claimed
-        if np.count_nonzero(kept) >= cfg.min_area_px:
+        if np.count_nonzero(kept) >= min_area:
             extra.append((kept, p, "kept"))
     return extra
 
@@ -765,13 +767,19 @@ def refine(
     config: MaskConfig = MaskConfig(),
     flow: NDArray[np.floating] | None = None,
     flow_valid: NDArray[np.bool_] | None = None,
+    min_area_px: int = MIN_OBJECT_AREA_PX,
 ) -> NDArray[np.uint16]:
     """Algorithm 1 without the bookkeeping: the refined hypothesis ``H_j``, (H, W) uint16.
 
     Parameters are those of :func:`refine_hypothesis`.
     """
     return refine_hypothesis(
-        propagated, new_clusters, config=config, flow=flow, flow_valid=flow_valid
+        propagated,
+        new_clusters,
+        config=config,
+        flow=flow,
+        flow_valid=flow_valid,
+        min_area_px=min_area_px,
     ).labels
 
 
@@ -1102,7 +1110,12 @@ def _merged(
 # --------------------------------------------------------------- shape regularisation
 
 
-def regularize(refinement: Refinement, *, config: MaskConfig = MaskConfig()) -> Refinement:
+def regularize(
+    refinement: Refinement,
+    *,
+    config: MaskConfig = MaskConfig(),
+    min_area_px: int = MIN_OBJECT_AREA_PX,
+) -> Refinement:
     """Fill each segment's holes and open it, so that masks do not fray over nudges.
 
     Motion clusters are decided pixel by pixel, by flow and by photometric tests that
@@ -1116,7 +1129,8 @@ def regularize(refinement: Refinement, *, config: MaskConfig = MaskConfig()) -> 
     Parameters
     ----------
     refinement : a refined hypothesis and its events.
-    config : fill_holes, smooth_radius_px and min_area_px.
+    config : regularize, fill_holes and smooth_radius_px.
+    min_area_px : pieces and segments smaller than this go, pixels.
 
     Returns
     -------
@@ -1137,7 +1151,7 @@ def regularize(refinement: Refinement, *, config: MaskConfig = MaskConfig()) -> 
         if config.smooth_radius_px > 0:
             seg = open_mask(seg.view(np.uint8), config.smooth_radius_px) > 0
         n, comp, stats, _ = cv2.connectedComponentsWithStats(seg.view(np.uint8), connectivity=8)
-        big = np.flatnonzero(stats[:, cv2.CC_STAT_AREA] >= config.min_area_px)
+        big = np.flatnonzero(stats[:, cv2.CC_STAT_AREA] >= min_area_px)
         seg = np.isin(comp, big[big > 0])
         target = out[box]
         target[seg & (target == 0)] = k
@@ -1145,7 +1159,7 @@ def regularize(refinement: Refinement, *, config: MaskConfig = MaskConfig()) -> 
     lut = np.zeros(areas.size, np.uint16)
     events: list[SegmentEvent] = []
     for e in refinement.events:
-        if areas[e.label] < config.min_area_px:
+        if areas[e.label] < min_area_px:
             continue
         lut[e.label] = len(events) + 1
         events.append(dataclasses.replace(e, label=len(events) + 1, area=int(areas[e.label])))

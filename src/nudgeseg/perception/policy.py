@@ -31,7 +31,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy import ndimage
 
-from nudgeseg.perception.checks import check_flow, check_labels, check_mask
+from nudgeseg.perception.checks import MIN_OBJECT_AREA_PX, check_flow, check_labels, check_mask
 from nudgeseg.perception.pile import PileEstimate
 
 __all__ = [
@@ -76,7 +76,6 @@ class PolicyConfig:
     tau_kappa: float = 1.5  # τ, condition-number threshold below which κ_* is noise
     distance_m: float = 0.005  # push length of a nudge after first contact, metres
     boundary_offset_px: float = 6.0  # how far outside the segment the tool starts, pixels
-    min_area_px: int = 50  # segments smaller than this are not nudged, pixels
     min_flow_px: int = 20  # segments with fewer valid flow vectors get no statistics
 
     def __post_init__(self) -> None:
@@ -249,6 +248,7 @@ def choose_nudge(
     config: PolicyConfig | None = None,
     rng: int | np.random.Generator | None = None,
     valid: NDArray[np.bool_] | None = None,
+    min_area_px: int = MIN_OBJECT_AREA_PX,
 ) -> NudgeDecision:
     """Pick the next nudge from the flow of the last nudge and the current hypothesis.
 
@@ -260,6 +260,7 @@ def choose_nudge(
     config : policy knobs.
     rng : seed or generator; only the random policy draws from it.
     valid : optional (H, W) bool, where ``flow`` is defined.
+    min_area_px : segments smaller than this (the smallest object) are not nudged.
 
     Returns
     -------
@@ -271,7 +272,7 @@ def choose_nudge(
     ValueError
         On malformed inputs.
     NoSegmentError
-        If ``labels`` holds no segment of at least ``config.min_area_px`` pixels with
+        If ``labels`` holds no segment of at least ``min_area_px`` pixels with
         ``config.min_flow_px`` valid flow vectors.
     """
     labels = check_labels("labels", labels)
@@ -279,7 +280,7 @@ def choose_nudge(
     config = config if config is not None else PolicyConfig()
     if config.kind not in _DECIDERS:
         raise ValueError(f"choose_nudge knows {sorted(_DECIDERS)}, not kind {config.kind!r}")
-    stats = _nudgeable(flow, labels, valid, config)
+    stats = _nudgeable(flow, labels, valid, config, min_area_px)
     return _DECIDERS[config.kind](stats, labels, config, np.random.default_rng(rng))
 
 
@@ -288,16 +289,17 @@ def _nudgeable(
     labels: NDArray[np.uint16],
     valid: NDArray[np.bool_] | None,
     config: PolicyConfig,
+    min_area_px: int,
 ) -> list[ClusterStats]:
     """Statistics of the segments a policy may nudge; :class:`NoSegmentError` if none."""
     stats = [
         s
         for s in cluster_statistics(flow, labels, valid=valid, min_flow_px=config.min_flow_px)
-        if s.area >= config.min_area_px
+        if s.area >= min_area_px
     ]
     if not stats:
         raise NoSegmentError(
-            f"labels has no segment of at least {config.min_area_px} px with "
+            f"labels has no segment of at least {min_area_px} px with "
             f"{config.min_flow_px} valid flow vectors to nudge"
         )
     return stats
@@ -393,6 +395,7 @@ class PolicyView:
     flow_valid: NDArray[np.bool_]  # (H, W) where a flow vector arrived
     pile: PileEstimate  # the active step's pile (Sec. II-A), in the view nudged from
     step: int  # index the nudge will have (1 for the first interactive nudge)
+    min_area_px: int = MIN_OBJECT_AREA_PX  # the smallest object, pixels
 
 
 @runtime_checkable
@@ -418,7 +421,9 @@ class _ConfiguredPolicy:
         """:func:`choose_nudge` with this policy's rule; :func:`retry_from_pile` if no
         segment can be nudged (label 0, reason ``"no_segment_pile_retry"``)."""
         try:
-            stats = _nudgeable(view.flow, view.labels, view.flow_valid, self.config)
+            stats = _nudgeable(
+                view.flow, view.labels, view.flow_valid, self.config, view.min_area_px
+            )
         except NoSegmentError:
             point, direction = retry_from_pile(
                 view.pile, rng, offset_px=self.config.boundary_offset_px

@@ -50,11 +50,13 @@ class Correlation(torch.autograd.Function):  # type: ignore[misc]
                 g2p[:, :, dy : dy + h, dx : dx + w].addcmul_(gk, f1)
         return g1, g2p[:, :, d : d + h, d : d + w], None
 
+
 def conv(cin: int, cout: int, *, stride: int = 1, dilation: int = 1) -> Any:
     return nn.Sequential(
         nn.Conv2d(cin, cout, 3, stride, padding=dilation, dilation=dilation),
         nn.LeakyReLU(0.1),
     )
+
 
 class Estimator(nn.Module):  # type: ignore[misc]
     """Flow and rho of one level from cost volume, features, and the level above."""
@@ -73,6 +75,7 @@ class Estimator(nn.Module):  # type: ignore[misc]
         feat = self.body(x)
         out = self.head(feat)
         return out[:, :2], out[:, 2:], feat
+
 
 class PWCNet(nn.Module):  # type: ignore[misc]
     """Compact PWC-Net with the four-channel head of Sec. II-D."""

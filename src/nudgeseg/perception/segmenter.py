@@ -15,6 +15,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 from numpy.typing import NDArray
 
+from nudgeseg.perception.checks import MIN_OBJECT_AREA_PX
 from nudgeseg.perception.cluster import (
     ClusterConfig,
     MotionSegmentation,
@@ -68,8 +69,11 @@ class DBSCANSegmenter:
 
     name = "dbscan"
 
-    def __init__(self, config: ClusterConfig | None = None) -> None:
+    def __init__(
+        self, config: ClusterConfig | None = None, *, min_area_px: int = MIN_OBJECT_AREA_PX
+    ) -> None:
         self.config = config if config is not None else ClusterConfig()
+        self.min_area_px = min_area_px  # clusters smaller than this (an object) go
 
     def segment(
         self,
@@ -83,7 +87,9 @@ class DBSCANSegmenter:
         """See :meth:`MotionSegmenter.segment`."""
         cc = self.config
         if roi is None:
-            return segment_motion(before, after, flow, valid=valid, config=cc)
+            return segment_motion(
+                before, after, flow, valid=valid, config=cc, min_area_px=self.min_area_px
+            )
         shift = np.eye(3)
         shift[:2, 2] = (roi[1].start, roi[0].start)
         crop_homography = None
@@ -98,6 +104,7 @@ class DBSCANSegmenter:
             valid=None if valid is None else valid[roi],
             homography=crop_homography,
             config=cc,
+            min_area_px=self.min_area_px,
         )
         return _uncrop(crop, roi, before.shape, shift)
 
