@@ -504,7 +504,7 @@ class _Run:
         t3 = time.perf_counter()
         refinement, motion_j, motion_valid = self._propagate(fr.flow, motion, valid)
         lost = 0
-        if valid is not None:
+        if valid is not None and cfg.termination.resume_on_lost_flow:
             lost = lost_area(
                 self.pile & ~valid,
                 labels,
