@@ -304,4 +304,5 @@ class FakeRobot:
             end_world=ends[1],
             contact=hit >= 0,
             tracking_error_m=0.0,
+            pushed_m=(length - s_hit) / self.px_per_m if hit >= 0 else 0.0,
         )

@@ -120,6 +120,8 @@ def test_loop_segments_the_fake_pile(n_blobs: int, seed: int) -> None:
     for s in res.steps:
         t = s.timings
         assert min(t.flow_s, t.segmentation_s, t.policy_s, t.propagation_s, t.robot_s) >= 0
+        # The robot's push outcome is recorded: driven on after contact, or nothing.
+        assert 0 <= s.pushed_m <= s.distance_m + 1e-9 and (s.contact or s.pushed_m == 0)
         assert s.n_segments == int(res.hypotheses[s.index].max())
     assert seen == {"active": 1, "step": res.n_nudges}
     assert res.history.at(res.steps[-1].index), "every step records its segments"

@@ -116,6 +116,11 @@ def test_nudge_moves_the_touched_object_and_not_the_table() -> None:
     point, direction = _push_target(robot, target)
     rep = robot.nudge(point, direction, 0.04)
     assert rep.contact
+    # The tool was driven the commanded distance beyond its first contact.
+    assert rep.pushed_m == pytest.approx(0.04, abs=1e-3)
+    # A push away from the pile, from outside it, touches nothing and pushes nothing.
+    miss = robot.nudge(np.array([20.0, 20.0]), np.array([-1.0, 0.0]), 0.01)
+    assert not miss.contact and miss.pushed_m == 0.0
     after = world.object_poses()
     moved = np.linalg.norm(after[:, :3, 3] - before[:, :3, 3], axis=1)
     assert moved[target - 1] > 0.01, moved

@@ -357,6 +357,7 @@ class StepRecord:
     kappa: float  # κ of that segment (nan where no policy chose it)
     reason: str  # why this nudge: "first_nudge", a policy reason, "verification", ...
     contact: bool  # whether the robot reported touching something
+    pushed_m: float  # how far the robot reported pushing after first contact, metres
     n_clusters: int  # motion clusters of this nudge
     n_segments: int  # segments in the hypothesis after this step
     convergence: float  # 1 - meanIoU(H_{i-n}, H_i) after this step (nan before n steps)
@@ -420,6 +421,7 @@ class _Perceived:
     policy_flow: NDArray[np.float32]  # residual flow warped onto the after grid
     policy_valid: NDArray[np.bool_]  # where a flow vector arrived on the after grid
     contact: bool
+    pushed_m: float  # reported push length after first contact, metres
     timings: StepTimings
     lost_px: int  # pixels of the pile whose flow failed its round trip (rho > bound)
 
@@ -524,6 +526,7 @@ class _Run:
             motion_j,
             motion_valid,
             bool(report.contact),
+            float(report.pushed_m),
             timings,
             lost,
         )
@@ -600,6 +603,7 @@ class _Run:
             kappa=float(nudge.kappa),
             reason=nudge.reason,
             contact=p.contact,
+            pushed_m=p.pushed_m,
             n_clusters=int(p.motion.labels.max()),
             n_segments=len(p.refinement.events),
             convergence=float(convergence),

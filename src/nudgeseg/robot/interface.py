@@ -57,6 +57,10 @@ class NudgeReport:
     end_world: NDArray[np.float64]  # (3,) where the tool tip ended the push, m
     contact: bool  # whether the tool touched anything during the push
     tracking_error_m: float  # RMS distance between commanded and actual tip path, m
+    # How far the tool was driven on after its first contact, m (0 without contact). A
+    # real arm knows it from its force or position error; with contact and no motion
+    # seen, the push was too short or the object too smooth to see move.
+    pushed_m: float = 0.0
 
 
 @runtime_checkable

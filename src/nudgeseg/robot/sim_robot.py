@@ -200,4 +200,6 @@ class SimRobot:
             # outcome, and evaluation sees it in the ground truth.
             pass
         after = self.observe()
-        return NudgeReport(after, push.start, push.end, push.contact, push.tracking_rms_m)
+        return NudgeReport(
+            after, push.start, push.end, push.contact, push.tracking_rms_m, push.pushed_m
+        )

@@ -73,6 +73,7 @@ class PushResult:
     contact: bool  # the probe touched an object during the push
     tracking_rms_m: float  # RMS distance between set-point and tip during the push, m
     sim_seconds: float  # simulated time the nudge took, s
+    pushed_m: float = 0.0  # set-point travel after the first contact, m (0 without contact)
 
 
 class PIDServo:
@@ -121,24 +122,26 @@ class PIDServo:
 
     def push(
         self, start: NDArray[np.float64], d: NDArray[np.float64], distance_m: float
-    ) -> tuple[float, bool]:
+    ) -> tuple[float, bool, float]:
         """Advance the set-point from ``start`` along unit ``d``; once the probe touches an
         object, push ``distance_m`` further and stop. Without contact the set-point stops
-        after ``max_approach_m + distance_m``. Returns RMS tracking error and contact."""
+        after ``max_approach_m + distance_m``. Returns RMS tracking error, contact and the
+        set-point travel after the first contact (m)."""
         w, cfg = self.world, self.config
         step = cfg.speed_m_s * w.config.timestep_s
         travel_end = cfg.max_approach_m + distance_m
-        s, touched, errs = 0.0, False, []
+        s, touched, errs, s_contact = 0.0, False, [], 0.0
         while s < travel_end:
             s = min(s + step, travel_end)
             target = start + s * d
             self.step_towards(target)
             errs.append(float(np.linalg.norm(target - w.tool_tip())))
             if not touched and w.tool_in_contact():
-                touched = True
+                touched, s_contact = True, s
                 travel_end = min(travel_end, s + distance_m)
         self.track((start + s * d)[None])
-        return float(np.sqrt(np.mean(np.square(errs)))), touched
+        pushed = s - s_contact if touched else 0.0
+        return float(np.sqrt(np.mean(np.square(errs)))), touched, pushed
 
 
 def _line(
@@ -183,9 +186,9 @@ def nudge(
         if abs(world.tool_tip()[2] - cfg.push_height_m) < 0.004:
             break
         start = start - cfg.backoff_m * d
-    rms, touched = servo.push(start, d, distance_m)
+    rms, touched, pushed = servo.push(start, d, distance_m)
     end = world.tool_tip()
     lift = end + np.array([0.0, 0.0, cfg.approach_height_m])
     servo.track(_line(end, lift, 2 * cfg.speed_m_s, dt))
     world.park_tool()
-    return PushResult(start, end, touched, rms, float(world.time - t0))
+    return PushResult(start, end, touched, rms, float(world.time - t0), pushed)
