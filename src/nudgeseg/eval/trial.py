@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -143,12 +144,34 @@ class TrialOutcome:
 
 
 def _pile_iou(pile: PileEstimate | None, gt: NDArray[np.uint16]) -> float:
+    """IoU of the pile hull ``C({O})`` with the union of the objects of ``gt``.
+
+    ``gt`` is the ``(H, W)`` ground truth of the frame the hull lives in; 0 without a pile.
+    """
     if pile is None:
         return 0.0
     fg = gt > 0
     inter = np.count_nonzero(pile.hull & fg)
     union = np.count_nonzero(pile.hull | fg)
     return float(inter / union) if union else 0.0
+
+
+def active_pile_truth(
+    rec: _Recorder,
+    labels_of: Callable[[int], NDArray[np.uint16]],
+    *,
+    default: NDArray[np.uint16],
+) -> NDArray[np.uint16]:
+    """The ``(H, W)`` ground truth the active step's pile hull is scored against.
+
+    The pile and its hull come out of the flow from the moved view to the first view, in
+    the pixels of the moved view (frame 1, the view the robot nudges from), so that is
+    the frame whose ground truth they are compared with; ``labels_of`` looks a frame's
+    ground truth up by index (:meth:`SimOracle.labels`). ``default`` without a pile.
+    """
+    if rec.active is None:
+        return default
+    return labels_of(rec.active[1].index)
 
 
 class _Recorder:
@@ -217,7 +240,7 @@ def run_trial(
         result = run_nudgeseg(robot, flow, config=spec.method, seed=spec.seed, hooks=hooks)
         gt = robot.oracle.labels(result.frame.index)
         scores = score_segmentation(result.labels, gt)
-        pile_gt = robot.oracle.labels(rec.active[0].index) if rec.active else gt
+        pile_gt = active_pile_truth(rec, robot.oracle.labels, default=gt)
         outcome = TrialOutcome(
             spec=spec,
             result=result,
