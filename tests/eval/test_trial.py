@@ -5,9 +5,11 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from nudgeseg.eval.trial import _pile_iou, _Recorder, active_pile_truth
+from nudgeseg.eval.trial import _pile_iou, _Recorder, active_pile_truth, trial_anatomy
 from nudgeseg.geometry import CameraIntrinsics
 from nudgeseg.perception.flow import FlowResult
+from nudgeseg.perception.loop import NudgeSegResult, StepRecord, StepTimings
+from nudgeseg.perception.masks import SegmentHistory
 from nudgeseg.perception.pile import PileEstimate
 from nudgeseg.robot.interface import Frame
 
@@ -54,3 +56,73 @@ def test_pile_is_scored_in_the_frame_it_lives_in() -> None:
     # Without a pile the default comes back and the pile IoU is 0.
     assert active_pile_truth(_Recorder(), truth.__getitem__, default=gt0) is gt0
     assert _pile_iou(None, gt0) == 0.0
+
+
+class _FakeOracle:
+    """Ground truth of frames 0..F-1: label images and object poses."""
+
+    def __init__(self, labels: list[NDArray[np.uint16]], poses: NDArray[np.float64]) -> None:
+        self._labels, self._poses = labels, poses
+
+    @property
+    def num_frames(self) -> int:
+        return len(self._labels)
+
+    def labels(self, index: int) -> NDArray[np.uint16]:
+        return self._labels[index]
+
+    def object_poses(self, index: int) -> NDArray[np.float64]:
+        return self._poses[index]
+
+
+def _step(index: int, *, contact: bool, n_clusters: int) -> StepRecord:
+    return StepRecord(
+        index=index,
+        kind="active" if index == 0 else "interactive",
+        point_px=np.zeros(2),
+        direction_px=np.array([1.0, 0.0]),
+        distance_m=0.005,
+        label=0,
+        kappa=float("nan"),
+        reason="test",
+        contact=contact,
+        n_clusters=n_clusters,
+        n_segments=1,
+        convergence=float("nan"),
+        split=False,
+        timings=StepTimings(),
+    )
+
+
+def test_trial_anatomy_scores_each_hypothesis_in_its_own_frame() -> None:
+    # Frames: 0 before the camera move, 1 after it, 2..5 after nudges 0..3. Object 1 moves
+    # 10 mm (and 10 px) in nudges 0 and 1; object 2 never moves and is outside the hull.
+    def gt_at(shift: int) -> NDArray[np.uint16]:
+        g = np.zeros((H, W), np.uint16)
+        g[20:40, 10 + shift : 30 + shift] = 1
+        g[20:40, 60:75] = 2
+        return g
+
+    gts = [gt_at(0), gt_at(0), gt_at(10), gt_at(20), gt_at(20), gt_at(20)]
+    poses = np.tile(np.eye(4), (6, 2, 1, 1))
+    poses[2:, 0, 0, 3] += 0.01
+    poses[3:, 0, 0, 3] += 0.01
+    # Hypothesis k lives in frame k + 2: it segments object 1 exactly there only.
+    hyps = tuple((g == 1).astype(np.uint16) for g in gts[2:])
+    frames = tuple(_frame(i) for i in range(2, 6))
+    steps = (
+        _step(0, contact=True, n_clusters=1),  # object 1 moves, nothing finished yet
+        _step(1, contact=True, n_clusters=1),  # object 1 moves again, finished in frame 2
+        _step(2, contact=False, n_clusters=0),
+        _step(3, contact=True, n_clusters=0),  # contact, nothing moved
+    )
+    result = NudgeSegResult(
+        hyps[-1], frames[-1], _pile(gts[1] == 1), steps, hyps, frames, SegmentHistory(), "budget"
+    )
+    a = trial_anatomy(result, _FakeOracle(gts, poses), _frame(1), names=["a", "b"])
+    outcomes = [n.outcome for n in a.nudges]
+    assert outcomes == ["moved_something_new", "moved_only_finished", "no_contact", "nothing_moved"]
+    assert a.nudges[0].moved == (1,) and a.nudges[1].unfinished_moved == ()
+    assert [o.cls for o in a.objects] == ["well", "never_moved_outside_pile"]
+    assert a.objects[0].path_m == 0.02 and a.objects[1].name == "b"
+    assert sum(a.to_dict()["objects"].values()) == 2

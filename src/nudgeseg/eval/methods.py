@@ -374,7 +374,8 @@ def active_run(outcome: TrialOutcome) -> MethodRun:
             "scene_faults_retried": summary["scene_faults_retried"],
             "flow": outcome.spec.flow,
             "robot": outcome.spec.robot,
-        },
+        }
+        | ({} if outcome.anatomy is None else {"anatomy": outcome.anatomy.to_dict()}),
     )
 
 

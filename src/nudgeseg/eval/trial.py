@@ -13,12 +13,20 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
 
 from nudgeseg import io, viz
+from nudgeseg.eval.anatomy import (
+    AnatomyConfig,
+    TrialAnatomy,
+    classify_objects,
+    finished_objects,
+    moved_between,
+    nudge_anatomy,
+)
 from nudgeseg.eval.metrics import SegmentationScores, score_segmentation
 from nudgeseg.perception.flow import (
     FLOW_BACKENDS,
@@ -117,6 +125,7 @@ class TrialOutcome:
     glued: list[bool]
     oracle: SimOracle  # ground truth of every frame the trial took (evaluation only)
     initial_frame: Frame | None = None  # the view before the first nudge (after the camera move)
+    anatomy: TrialAnatomy | None = None  # why each object ended as it did (eval.anatomy)
 
     def summary(self) -> dict[str, Any]:
         """The ``result.json`` record."""
@@ -140,7 +149,7 @@ class TrialOutcome:
             "instances": self.instances,
             "glued": self.glued,
             "scene_faults_retried": self.scene_faults,
-        }
+        } | ({} if self.anatomy is None else {"anatomy": self.anatomy.to_dict()})
 
 
 def _pile_iou(pile: PileEstimate | None, gt: NDArray[np.uint16]) -> float:
@@ -172,6 +181,82 @@ def active_pile_truth(
     if rec.active is None:
         return default
     return labels_of(rec.active[1].index)
+
+
+class PoseOracle(Protocol):
+    """What :func:`trial_anatomy` reads of a :class:`SimOracle`."""
+
+    @property
+    def num_frames(self) -> int:
+        """How many frames were taken."""
+        ...
+
+    def labels(self, index: int) -> NDArray[np.uint16]:
+        """``(H, W)`` instance labels of frame ``index``."""
+        ...
+
+    def object_poses(self, index: int) -> NDArray[np.float64]:
+        """``(K, 4, 4)`` object poses when frame ``index`` was taken."""
+        ...
+
+
+def trial_anatomy(
+    result: NudgeSegResult,
+    oracle: PoseOracle,
+    before_first: Frame | None,
+    *,
+    names: list[str] | None = None,
+    config: AnatomyConfig | None = None,
+) -> TrialAnatomy:
+    """The failure anatomy of a finished run (:mod:`nudgeseg.eval.anatomy`).
+
+    Parameters
+    ----------
+    result : NudgeSegResult
+        The run; ``result.hypotheses[k]`` lives in ``result.frames[k]``, the frame after
+        nudge ``k``.
+    oracle : PoseOracle
+        Ground truth of every frame the run took (a :class:`SimOracle`).
+    before_first : Frame or None
+        The view before the first nudge (after the camera move): the frame the pile hull
+        lives in and nudge 0 starts from; ``None`` takes the final frame (no nudge made).
+    names : list of str, optional
+        Instance names, one per object.
+    config : AnatomyConfig, optional
+        Thresholds; ``None`` uses the defaults.
+    """
+    config = AnatomyConfig() if config is None else config
+    final = result.frame.index
+    start = final if before_first is None else before_first.index
+    poses = np.stack([oracle.object_poses(i) for i in range(oracle.num_frames)])
+    objects = classify_objects(
+        result.labels,
+        oracle.labels(final),
+        oracle.labels(start),
+        None if result.pile is None else result.pile.hull,
+        poses,
+        names=names,
+        config=config,
+    )
+    k = poses.shape[1]
+    # Nudge k goes from the frame of hypothesis k - 1 (the moved view and the empty
+    # hypothesis for k = 0) to the frame of hypothesis k.
+    befores = [start] + [f.index for f in result.frames[:-1]]
+    hyps = [np.zeros_like(result.labels)] + list(result.hypotheses[:-1])
+    nudges = []
+    for rec, b, hyp, after in zip(result.steps, befores, hyps, result.frames, strict=True):
+        nudges.append(
+            nudge_anatomy(
+                rec.index,
+                contact=rec.contact,
+                n_clusters=rec.n_clusters,
+                moved=moved_between(
+                    oracle.object_poses(b), oracle.object_poses(after.index), config=config
+                ),
+                finished=finished_objects(hyp, oracle.labels(b), k, config=config),
+            )
+        )
+    return TrialAnatomy(objects, tuple(nudges))
 
 
 class _Recorder:
@@ -254,6 +339,9 @@ def run_trial(
             oracle=robot.oracle,
             # The view before the first nudge: frame 1 (after the camera move).
             initial_frame=robot.frames[min(1, len(robot.frames) - 1)],
+        )
+        outcome.anatomy = trial_anatomy(
+            result, robot.oracle, outcome.initial_frame, names=outcome.instances
         )
         if out is not None:
             write_trial(outcome, rec, Path(out), step_pictures=step_pictures)
