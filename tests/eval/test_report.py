@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from nudgeseg.eval.anatomy import NUDGE_OUTCOMES, OBJECT_CLASSES
 from nudgeseg.eval.methods import EvalSettings, NoiseSetting
 from nudgeseg.eval.report import (
     PAPER_TABLE_I,
@@ -217,3 +218,69 @@ def test_small_evaluation_end_to_end(tmp_path: Path) -> None:
     ious = [float(x) for x in re.findall(r"IoU ([0-9.]+) · DR50", page)]
     assert ious == sorted(ious) and len(ious) == 10
     assert np.isfinite(ious).all()
+
+
+def _anatomy(objects: dict[str, int], nudges: dict[str, int]) -> dict[str, object]:
+    per = [
+        {"label": i + 1, "name": f"obj{i + 1}", "class": c, "iou": 0.5}
+        for i, c in enumerate(c for c, n in objects.items() for _ in range(n))
+    ]
+    return {
+        "objects": {c: objects.get(c, 0) for c in OBJECT_CLASSES},
+        "nudges": {o: nudges.get(o, 0) for o in NUDGE_OUTCOMES},
+        "per_object": per,
+        "per_nudge": [],
+    }
+
+
+def _section_rows(md: str, title: str) -> list[list[str]]:
+    table = md.split(f"### {title}")[1].split("###")[0]
+    return [
+        [c.strip() for c in line.strip("|").split("|")]
+        for line in table.splitlines()
+        if line.startswith("| ") and not line.startswith("| Sequence")
+    ]
+
+
+def test_failure_anatomy_section(tmp_path: Path) -> None:
+    rf = ResultsFile(tmp_path / RESULTS_NAME)
+    a0 = _anatomy(
+        {"well": 3, "merged": 2, "never_moved_in_pile": 1},
+        {"no_contact": 1, "moved_something_new": 3},
+    )
+    a1 = _anatomy({"well": 1, "partial": 1}, {"moved_only_finished": 2, "nothing_moved": 1})
+    rf.append(
+        [
+            _row("ycb", 0, "nudgeseg", 0.6, anatomy=a0),
+            _row("ycb", 1, "nudgeseg", 0.5, anatomy=a1),
+            _row("ycb", 2, "nudgeseg", 0.4),  # an older line without the field
+            _row("ycb", 0, "passive-fh", 0.3),
+        ]
+    )
+    rep = write_report(tmp_path)
+    md = rep.markdown.read_text()
+    assert "## Failure anatomy" in md
+    objects = _section_rows(md, "Failure anatomy: ground-truth objects by class (%)")
+    assert len(objects) == 1  # nudgeseg only: the passive method has no anatomy
+    seq, method, trials, total, *cells = objects[0]
+    assert (seq, method, trials, total) == ("YCB", "nudgeseg", "2", "8")
+    shares = dict(zip(OBJECT_CLASSES, map(float, cells), strict=True))
+    assert shares["well"] == 50.0 and shares["merged"] == 25.0 and shares["partial"] == 12.5
+    assert sum(shares.values()) == pytest.approx(100.0, abs=0.2)
+    (nudge_row,) = _section_rows(md, "Failure anatomy: nudges by outcome (%)")
+    assert nudge_row[2:4] == ["2", "7"]
+    cells = nudge_row[4:]
+    assert sum(map(float, cells)) == pytest.approx(100.0, abs=0.2)
+    page = rep.html.read_text()
+    assert "<h2>Failure anatomy</h2>" in page
+    assert "objects: well 3 · merged 2 · never_moved_in_pile 1" in page
+    assert "4 obj4: merged (IoU 0.50)" in page
+
+
+def test_report_without_anatomy_has_no_section(tmp_path: Path) -> None:
+    rf = ResultsFile(tmp_path / RESULTS_NAME)
+    rf.append([_row("rocks", 0, "nudgeseg", 0.2), _row("rocks", 1, "nudgeseg", 0.4)])
+    rep = write_report(tmp_path)
+    md = rep.markdown.read_text()
+    assert "Failure anatomy" not in md and "### Table II (a)" in md
+    assert "class='anatomy'" not in rep.html.read_text()

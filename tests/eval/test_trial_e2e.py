@@ -10,7 +10,12 @@ import numpy as np
 import pytest
 
 from nudgeseg.cli import main
+from nudgeseg.eval.anatomy import OBJECT_CLASSES
+from nudgeseg.eval.methods import EvalSettings
+from nudgeseg.eval.runner import RESULTS_NAME, Block, run_eval
 from nudgeseg.io import read_labels
+from nudgeseg.perception.loop import NudgeSegConfig
+from nudgeseg.sim.world import CameraConfig, WorldConfig
 
 
 @pytest.mark.slow
@@ -30,3 +35,23 @@ def test_nudgeseg_run_segments_a_rocks_pile(tmp_path: Path) -> None:
     assert len(steps) == result["nudges"] and steps[0]["kind"] == "active"
     for name in ("final.png", "run.gif", "active_step.png", "step_00.png"):
         assert (out / name).stat().st_size > 0
+
+
+@pytest.mark.slow
+def test_every_object_and_nudge_has_one_anatomy_entry(tmp_path: Path) -> None:
+    settings = EvalSettings(
+        world=WorldConfig(camera=CameraConfig(width=320, height=240)),
+        method=NudgeSegConfig(max_nudges=4),
+    )
+    blocks = [Block(("rocks",), ("nudgeseg",))]
+    run_eval(tmp_path, blocks, trials=1, settings=settings, workers=1, progress=False)
+    (row,) = [json.loads(x) for x in (tmp_path / RESULTS_NAME).read_text().splitlines()]
+    assert row["status"] == "ok", row.get("error")
+    a = row["anatomy"]
+    assert list(a["objects"]) == list(OBJECT_CLASSES)
+    assert sum(a["objects"].values()) == row["count"] == len(a["per_object"]) > 0
+    assert sum(a["nudges"].values()) == row["nudges"] == len(a["per_nudge"])
+    # 'well' objects are exactly those DR_75 counts among the evaluated ones.
+    assert a["objects"]["well"] == round(row["dr75"] * row["objects"])
+    saved = json.loads((tmp_path / row["trial_dir"] / "result.json").read_text())
+    assert saved["anatomy"] == a

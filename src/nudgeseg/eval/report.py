@@ -5,13 +5,15 @@ writes
 
 - ``report.md``: Table I (sequences, N, N_avg), Table II (a)-(d) (IoU, DR_50, DR_75,
   IoU_s) in the paper's layout, the ablations, Table III (flow noise), the UOIS measures
-  (overlap / boundary P, R, F and %75, as OCID / OSD evaluations report them), timings
-  and failures;
+  (overlap / boundary P, R, F and %75, as OCID / OSD evaluations report them), timings,
+  failures, and the failure anatomy of active methods (:mod:`nudgeseg.eval.anatomy`: the
+  share of objects in each class and of nudges in each outcome; left out when no result
+  line carries an ``anatomy`` field);
 - ``plots/``: bar charts per metric (sequences x methods, with the confidence
   intervals and the paper's NudgeSeg figure as a tick) and noise curves;
 - ``report.html``: the same tables and plots, and a gallery of trials, worst first
   (failures, then increasing IoU): first frame, final masks beside ground truth, the
-  animation.
+  animation, and each active trial's object classes and nudge outcomes.
 
 Statistics
 ----------
@@ -39,6 +41,7 @@ from typing import Any
 
 import numpy as np
 
+from nudgeseg.eval.anatomy import NUDGE_OUTCOMES, OBJECT_CLASSES
 from nudgeseg.eval.methods import METHODS, TABLE_II_METHODS, TABLE_III_NOISE, NoiseSetting
 from nudgeseg.eval.runner import RESULTS_NAME, ResultsFile
 from nudgeseg.eval.sequences import SEQUENCES, TABLE_SEQUENCES
@@ -531,6 +534,88 @@ def table_failures(res: _Results) -> Table | None:
     )
 
 
+# ------------------------------------------------------------------ failure anatomy
+
+
+def _anatomy_table(res: _Results, part: str, keys: Sequence[str], title: str) -> Table | None:
+    """Per sequence, method and noise: the share of ``part`` ("objects" or "nudges") in
+    each of ``keys``, pooled over the trials whose result line has an anatomy."""
+    groups: dict[tuple[str, str, str], list[dict[str, int]]] = {}
+    for r in res.ok:
+        counts = (r.get("anatomy") or {}).get(part)
+        if isinstance(counts, dict):
+            groups.setdefault((r["sequence"], r["method"], r["noise"]), []).append(counts)
+    if not groups:
+        return None
+    rows = []
+    for s in res.sequences:
+        for m in res.methods:
+            for n in sorted({k[2] for k in groups if k[:2] == (s, m)}, key=lambda x: x != "none"):
+                trials = groups[(s, m, n)]
+                total = sum(int(c.get(k, 0)) for c in trials for k in keys)
+                cells = [
+                    f"{100.0 * sum(int(c.get(k, 0)) for c in trials) / total:.1f}" if total else "–"
+                    for k in keys
+                ]
+                name = m if n == "none" else f"{m} (noise {n})"
+                rows.append([_paper_seq_name(s), name, str(len(trials)), str(total), *cells])
+    return Table(title, ["Sequence", "Method", "trials", part, *keys], rows)
+
+
+ANATOMY_INTRO = (
+    "Why active methods fail, from the simulator's ground truth: the share of ground-truth "
+    "objects in each class and of nudges in each outcome (rows sum to 100 %). Result lines "
+    "without an anatomy (older runs, passive methods) are left out."
+)
+
+
+def tables_anatomy(res: _Results) -> list[Table]:
+    """The failure anatomy: % of objects per class and % of nudges per outcome."""
+    objects = _anatomy_table(
+        res, "objects", OBJECT_CLASSES, "Failure anatomy: ground-truth objects by class (%)"
+    )
+    nudges = _anatomy_table(res, "nudges", NUDGE_OUTCOMES, "Failure anatomy: nudges by outcome (%)")
+    if objects is not None:
+        objects.notes.append(
+            "Every object of the scene (glued groups as one) gets the first class that holds: "
+            "not visible at the end -> toppled_or_lost; IoU >= 0.75 well; >= 0.5 partly; never "
+            "moved (< 3 mm, < 5°) -> never_moved_in_pile / _outside_pile (pile hull of the active "
+            "step); its best-overlapping segment covers >= 30 % of it and of another object -> "
+            "merged; that segment covers >= 10 % of it with precision or recall >= 0.5 -> partial; "
+            "tilted > 30°, travelled > 30 mm or under 25 % still visible -> toppled_or_lost; "
+            "otherwise moved_not_segmented (nudgeseg.eval.anatomy). Pooled over trials."
+        )
+    if nudges is not None:
+        nudges.notes.append(
+            "First outcome that holds: no contact reported; nothing moved (>= 3 mm or 5°) "
+            "between the frames before and after; no motion cluster; every moved object "
+            "already had IoU >= 0.75 in the hypothesis before the nudge (moved_only_finished); "
+            "otherwise moved_something_new. Pooled over trials."
+        )
+    return [t for t in (objects, nudges) if t is not None]
+
+
+def _anatomy_lines(r: dict[str, Any]) -> list[str]:
+    """The gallery's lines of one trial's anatomy; none when the line has none."""
+    a = r.get("anatomy")
+    if not isinstance(a, dict):
+        return []
+
+    def counts(part: str) -> str:
+        c = a.get(part) or {}
+        return " · ".join(f"{k} {v}" for k, v in c.items() if v) or "–"
+
+    per = [
+        f"{o.get('label')} {o.get('name') or ''}: {o.get('class')} (IoU {o.get('iou', 0):.2f})"
+        for o in a.get("per_object") or []
+    ]
+    return [
+        f"objects: {counts('objects')}",
+        f"nudges: {counts('nudges')}",
+        "per object: " + (" · ".join(per) or "–"),
+    ]
+
+
 # --------------------------------------------------------------------------- plots
 
 
@@ -684,6 +769,9 @@ def _gallery(res: _Results, root: Path, limit: int | None) -> str:
                     f"<a href='{src}'><img loading='lazy' src='{src}' title='{e(title)}' "
                     f"alt='{e(title)}'></a>"
                 )
+        lines = _anatomy_lines(r)
+        if lines:
+            parts.append("<p class='anatomy'>" + "<br>".join(e(x) for x in lines) + "</p>")
         if r.get("status") != "ok" and r.get("traceback"):
             parts.append(f"<pre>{e(str(r['traceback']))}</pre>")
         parts.append("</div>")
@@ -699,6 +787,7 @@ th:first-child, td:first-child { text-align: left; }
 p.note { font-size: 0.8em; color: #444; max-width: 60em; }
 .trial { border-top: 1px solid #ccc; padding: 0.5em 0; }
 .trial img { height: 180px; margin-right: 4px; }
+p.anatomy { font-size: 0.8em; margin: 0.2em 0; }
 pre { font-size: 0.75em; background: #f4f4f4; overflow-x: auto; }
 """
 
@@ -752,6 +841,7 @@ def write_report(run_dir: str | Path, *, gallery_limit: int | None = None) -> Re
     tables += [table_iii(res, s) for s in noise_sequences(res)]
     tables += [table_uois(res), table_timing(res), table_failures(res)]
     shown = [t for t in tables if t is not None]
+    anatomy = tables_anatomy(res)
     plots = _plots(res, root / "plots")
 
     intro = (
@@ -762,6 +852,9 @@ def write_report(run_dir: str | Path, *, gallery_limit: int | None = None) -> Re
     )
     md = ["# NudgeSeg evaluation report", "", intro, ""]
     md += [t.markdown() for t in shown]
+    if anatomy:
+        md += ["## Failure anatomy", "", ANATOMY_INTRO, ""]
+        md += [t.markdown() for t in anatomy]
     if plots:
         md += ["### Plots", ""]
         md += [f"![{p.stem}](plots/{p.name})" for p in plots]
@@ -778,6 +871,9 @@ def write_report(run_dir: str | Path, *, gallery_limit: int | None = None) -> Re
         f"<p>{e(intro)}</p>",
     ]
     page += [t.html() for t in shown]
+    if anatomy:
+        page += ["<h2>Failure anatomy</h2>", f"<p>{e(ANATOMY_INTRO)}</p>"]
+        page += [t.html() for t in anatomy]
     page += [f"<p><img src='plots/{e(p.name)}' alt='{e(p.stem)}'></p>" for p in plots]
     page.append(_gallery(res, root, gallery_limit))
     page.append("</body></html>")
