@@ -143,6 +143,8 @@ def test_every_object_class_is_reachable() -> None:
     assert objs[1].iou == pytest.approx(0.6) and objs[3].recall == 1.0
     assert objs[9].max_tilt_deg == pytest.approx(45.0) and objs[10].path_m == pytest.approx(0.05)
     assert objs[7].in_pile and not objs[8].in_pile
+    assert [objs[k].why for k in (6, 9, 10)] == ["not_visible", "toppled", "shoved"]
+    assert objs[11].why == ""
     d = objs[2].to_dict()
     assert d["class"] == "partial" and "cls" not in d and d["precision"] == 1.0
     with pytest.raises(ValueError, match=r"names must hold one name per object \(12\), got 2"):
@@ -158,7 +160,7 @@ def test_mostly_hidden_at_the_end_is_lost() -> None:
     poses[1, 0, 0, 3] += 0.01
     cfg = AnatomyConfig(min_visible_px=50)
     (obj,) = classify_objects(np.zeros_like(gt0), gt1, gt0, None, poses, config=cfg)
-    assert obj.cls == "toppled_or_lost" and obj.visible_px == 80
+    assert obj.cls == "toppled_or_lost" and obj.why == "mostly_hidden" and obj.visible_px == 80
     (obj,) = classify_objects(np.zeros_like(gt0), gt0, gt0, None, poses, config=cfg)
     assert obj.cls == "moved_not_segmented"
 

@@ -222,7 +222,7 @@ def test_small_evaluation_end_to_end(tmp_path: Path) -> None:
 
 def _anatomy(objects: dict[str, int], nudges: dict[str, int]) -> dict[str, object]:
     per = [
-        {"label": i + 1, "name": f"obj{i + 1}", "class": c, "iou": 0.5}
+        {"label": i + 1, "name": f"obj{i + 1}", "class": c, "iou": 0.7499}
         for i, c in enumerate(c for c, n in objects.items() for _ in range(n))
     ]
     return {
@@ -274,7 +274,7 @@ def test_failure_anatomy_section(tmp_path: Path) -> None:
     page = rep.html.read_text()
     assert "<h2>Failure anatomy</h2>" in page
     assert "objects: well 3 · merged 2 · never_moved_in_pile 1" in page
-    assert "4 obj4: merged (IoU 0.50)" in page
+    assert "4 obj4: merged (IoU 0.74)" in page  # rounded down: not shown as 0.75
 
 
 def test_report_without_anatomy_has_no_section(tmp_path: Path) -> None:

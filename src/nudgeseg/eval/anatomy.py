@@ -40,6 +40,9 @@ gives the class (order of precedence):
    frame after the camera move are visible at the end.
 9. ``moved_not_segmented``: it moved, and none of the above.
 
+A ``toppled_or_lost`` object's ``why`` says which rule put it there: ``not_visible``
+(rule 1), else the first of ``toppled``, ``shoved``, ``mostly_hidden`` that holds.
+
 Nudge outcomes
 --------------
 An object *moved in a nudge* if between the frame before and the frame after the nudge
@@ -404,6 +407,7 @@ class ObjectAnatomy:
     label: int  # ground-truth label (1..K)
     name: str  # instance name, "" when not given
     cls: str  # one of OBJECT_CLASSES
+    why: str  # toppled_or_lost only: "not_visible", "toppled", "shoved" or "mostly_hidden"
     iou: float  # IoU with its matched segment in the final frame, 0 if unmatched
     segment: int  # best-overlapping segment in the final frame, 0 if none
     precision: float  # of that segment on the object
@@ -417,10 +421,10 @@ class ObjectAnatomy:
     initial_visible_px: int  # visible pixels after the camera move
 
     def to_dict(self) -> dict[str, Any]:
-        """JSON-friendly form, floats rounded to 4 digits (``class`` for ``cls``)."""
+        """JSON-friendly form, floats rounded to 6 digits (``class`` for ``cls``)."""
         d = asdict(self)
         d["class"] = d.pop("cls")
-        return {k: round(v, 4) if isinstance(v, float) else v for k, v in d.items()}
+        return {k: round(v, 6) if isinstance(v, float) else v for k, v in d.items()}
 
 
 def classify_objects(
@@ -474,11 +478,13 @@ def classify_objects(
     never = (motion.max_shift_m < config.moved_translation_m) & (
         motion.max_rotation_deg < config.moved_rotation_deg
     )
-    disturbed = (
-        (motion.max_tilt_deg > config.toppled_tilt_deg)
-        | (motion.path_m > config.shoved_path_m)
-        | ((start_px > 0) & (end_px < config.lost_visible_fraction * start_px))
-    )
+    # Rule 8's causes, in the order the `why` field names the first that holds.
+    causes = {
+        "toppled": motion.max_tilt_deg > config.toppled_tilt_deg,
+        "shoved": motion.path_m > config.shoved_path_m,
+        "mostly_hidden": (start_px > 0) & (end_px < config.lost_visible_fraction * start_px),
+    }
+    disturbed = np.logical_or.reduce(list(causes.values()))
     out = []
     for j, lab in enumerate(labels):
         cls = object_class(
@@ -491,11 +497,15 @@ def classify_objects(
             config=config,
         )
         c = covers[lab]
+        why = ""
+        if cls == "toppled_or_lost":
+            why = "not_visible" if lab not in iou else next(k for k, v in causes.items() if v[j])
         out.append(
             ObjectAnatomy(
                 label=lab,
                 name=names[j] if names is not None else "",
                 cls=cls,
+                why=why,
                 iou=float(iou.get(lab, 0.0)),
                 segment=c.segment,
                 precision=c.precision,

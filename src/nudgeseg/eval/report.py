@@ -605,10 +605,13 @@ def _anatomy_lines(r: dict[str, Any]) -> list[str]:
         c = a.get(part) or {}
         return " · ".join(f"{k} {v}" for k, v in c.items() if v) or "–"
 
-    per = [
-        f"{o.get('label')} {o.get('name') or ''}: {o.get('class')} (IoU {o.get('iou', 0):.2f})"
-        for o in a.get("per_object") or []
-    ]
+    def one(o: dict[str, Any]) -> str:
+        # IoU rounded down, so that an object just under a class bound does not show it.
+        iou = math.floor(float(o.get("iou") or 0.0) * 100.0) / 100.0
+        why = f", {o['why']}" if o.get("why") else ""
+        return f"{o.get('label')} {o.get('name') or ''}: {o.get('class')} (IoU {iou:.2f}{why})"
+
+    per = [one(o) for o in a.get("per_object") or []]
     return [
         f"objects: {counts('objects')}",
         f"nudges: {counts('nudges')}",
