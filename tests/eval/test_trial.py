@@ -126,3 +126,12 @@ def test_trial_anatomy_scores_each_hypothesis_in_its_own_frame() -> None:
     assert [o.cls for o in a.objects] == ["well", "never_moved_outside_pile"]
     assert a.objects[0].path_m == 0.02 and a.objects[1].name == "b"
     assert sum(a.to_dict()["objects"].values()) == 2
+
+
+def test_trial_anatomy_without_a_pile_has_no_nudges() -> None:
+    gt = np.zeros((H, W), np.uint16)
+    gt[20:40, 10:30] = 1
+    empty = np.zeros_like(gt)
+    result = NudgeSegResult(empty, _frame(1), None, (), (), (), SegmentHistory(), "pile_not_found")
+    a = trial_anatomy(result, _FakeOracle([gt, gt], np.tile(np.eye(4), (2, 1, 1, 1))), _frame(1))
+    assert a.nudges == () and [o.cls for o in a.objects] == ["never_moved_outside_pile"]

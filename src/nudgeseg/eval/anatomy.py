@@ -427,6 +427,27 @@ class ObjectAnatomy:
         return {k: round(v, 6) if isinstance(v, float) else v for k, v in d.items()}
 
 
+def _motion_flags(
+    motion: ObjectMotion,
+    start_px: NDArray[np.integer],
+    end_px: NDArray[np.integer],
+    *,
+    config: AnatomyConfig,
+) -> tuple[NDArray[np.bool_], dict[str, NDArray[np.bool_]]]:
+    """``(K,)`` "never moved" and the causes of rule 8 (toppled, shoved, mostly hidden),
+    in the order the ``why`` field names the first that holds; ``start_px`` and
+    ``end_px`` are the ``(K,)`` visible pixels after the camera move and at the end."""
+    never = (motion.max_shift_m < config.moved_translation_m) & (
+        motion.max_rotation_deg < config.moved_rotation_deg
+    )
+    causes = {
+        "toppled": motion.max_tilt_deg > config.toppled_tilt_deg,
+        "shoved": motion.path_m > config.shoved_path_m,
+        "mostly_hidden": (start_px > 0) & (end_px < config.lost_visible_fraction * start_px),
+    }
+    return never, causes
+
+
 def classify_objects(
     pred: NDArray[np.integer],
     gt_final: NDArray[np.integer],
@@ -441,10 +462,8 @@ def classify_objects(
 
     Parameters
     ----------
-    pred : (H, W) integer ndarray
-        The final hypothesis, in the final frame.
-    gt_final : (H, W) integer ndarray
-        Ground truth of the final frame.
+    pred, gt_final : (H, W) integer ndarray
+        The final hypothesis and the ground truth of its (the final) frame.
     gt_initial : (H, W) integer ndarray
         Ground truth of the view after the camera move (the frame the hull lives in).
     hull : (H, W) bool ndarray or None
@@ -475,15 +494,7 @@ def classify_objects(
     members = pile_members(gt_initial, hull, k, config=config)
     end_px = np.bincount(np.asarray(gt_final).ravel(), minlength=k + 1)[1 : k + 1]
     start_px = np.bincount(np.asarray(gt_initial).ravel(), minlength=k + 1)[1 : k + 1]
-    never = (motion.max_shift_m < config.moved_translation_m) & (
-        motion.max_rotation_deg < config.moved_rotation_deg
-    )
-    # Rule 8's causes, in the order the `why` field names the first that holds.
-    causes = {
-        "toppled": motion.max_tilt_deg > config.toppled_tilt_deg,
-        "shoved": motion.path_m > config.shoved_path_m,
-        "mostly_hidden": (start_px > 0) & (end_px < config.lost_visible_fraction * start_px),
-    }
+    never, causes = _motion_flags(motion, start_px, end_px, config=config)
     disturbed = np.logical_or.reduce(list(causes.values()))
     out = []
     for j, lab in enumerate(labels):
@@ -496,10 +507,9 @@ def classify_objects(
             toppled_or_lost=bool(disturbed[j]),
             config=config,
         )
-        c = covers[lab]
         why = ""
         if cls == "toppled_or_lost":
-            why = "not_visible" if lab not in iou else next(k for k, v in causes.items() if v[j])
+            why = "not_visible" if lab not in iou else next(c for c, v in causes.items() if v[j])
         out.append(
             ObjectAnatomy(
                 label=lab,
@@ -507,10 +517,7 @@ def classify_objects(
                 cls=cls,
                 why=why,
                 iou=float(iou.get(lab, 0.0)),
-                segment=c.segment,
-                precision=c.precision,
-                recall=c.recall,
-                other_cover=c.other_cover,
+                **asdict(covers[lab]),
                 max_shift_m=float(motion.max_shift_m[j]),
                 path_m=float(motion.path_m[j]),
                 max_tilt_deg=float(motion.max_tilt_deg[j]),

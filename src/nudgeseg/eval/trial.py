@@ -240,9 +240,10 @@ def trial_anatomy(
     )
     k = poses.shape[1]
     # Nudge k goes from the frame of hypothesis k - 1 (the moved view and the empty
-    # hypothesis for k = 0) to the frame of hypothesis k.
-    befores = [start] + [f.index for f in result.frames[:-1]]
-    hyps = [np.zeros_like(result.labels)] + list(result.hypotheses[:-1])
+    # hypothesis for k = 0) to the frame of hypothesis k. No nudge without a pile.
+    n = len(result.steps)
+    befores = ([start] + [f.index for f in result.frames])[:n]
+    hyps = ([np.zeros_like(result.labels)] + list(result.hypotheses))[:n]
     nudges = []
     for rec, b, hyp, after in zip(result.steps, befores, hyps, result.frames, strict=True):
         nudges.append(
