@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import math
 import os
+import shutil
+import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -22,6 +26,76 @@ def ensure_dir(path: str | Path) -> Path:
     return p
 
 
+def check_output_dir(path: str | Path, *, need_bytes: int = 0, what: str = "--out") -> Path:
+    """Check, before any work, that folder ``path`` exists or can be created, is a
+    folder, is writable and has ``need_bytes`` free. Nothing is created.
+
+    The nearest existing folder of ``path`` is tried with a real temporary file (so a
+    read-only mount is caught even when running as root, where ``os.access`` says yes).
+
+    Raises
+    ------
+    ValueError
+        Naming ``what``, the path and the problem.
+    """
+    p = Path(path)
+    if not str(path).strip():
+        raise ValueError(f"{what} is empty; give a folder")
+    if p.exists() and not p.is_dir():
+        raise ValueError(f"{what} {p} exists and is not a folder")
+    base = p
+    while not base.exists():
+        if base.parent == base:
+            break
+        base = base.parent
+    if not base.is_dir():
+        raise ValueError(f"{what} {p} cannot be created: {base} is not a folder")
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".nudgeseg-write-test-", dir=base)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise ValueError(f"{what} {p} is not writable ({base}: {exc.strerror or exc})") from None
+    if need_bytes > 0:
+        free = shutil.disk_usage(base).free
+        if free < need_bytes:
+            raise ValueError(
+                f"{what} {p}: not enough free space, {_mb(free)} free but this needs about "
+                f"{_mb(need_bytes)}"
+            )
+    return p
+
+
+def _mb(n: int) -> str:
+    return f"{n / 1e6:.0f} MB" if n >= 1e7 else f"{n / 1e6:.1f} MB"
+
+
+def atomic_write_bytes(path: str | Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` atomically: a temporary file in the same folder,
+    flushed and ``fsync``-ed, then ``os.replace``. A crash or a full disk leaves the old
+    file (or none), never a truncated one; the temporary file is removed on failure."""
+    p = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, p)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+
+
+def save_npy(path: str | Path, array: NDArray[np.generic]) -> None:
+    """:func:`numpy.save` ``array`` to ``path`` atomically (see :func:`atomic_write_bytes`)."""
+    buf = io.BytesIO()
+    np.save(buf, np.asarray(array), allow_pickle=False)
+    atomic_write_bytes(path, buf.getvalue())
+
+
 def write_png(path: str | Path, image: NDArray[np.generic]) -> None:
     """Write grey uint8, RGB uint8 or 16-bit label images as PNG (atomically)."""
     img = np.asarray(image)
@@ -30,10 +104,10 @@ def write_png(path: str | Path, image: NDArray[np.generic]) -> None:
     if img.dtype == np.bool_:
         img = img.astype(np.uint8) * 255
     p = Path(path)
-    tmp = p.with_name(p.name + ".tmp.png")
-    if not cv2.imwrite(str(tmp), img):
-        raise OSError(f"could not write image {p}")
-    os.replace(tmp, p)
+    ok, encoded = cv2.imencode(".png", img)
+    if not ok:
+        raise OSError(f"could not encode image {p} ({img.dtype}, shape {img.shape})")
+    atomic_write_bytes(p, encoded.tobytes())
 
 
 def read_image(path: str | Path, *, gray: bool = True) -> NDArray[np.uint8]:
@@ -75,10 +149,7 @@ def _jsonable(obj: Any) -> Any:
 
 def write_json(path: str | Path, obj: Any) -> None:
     """Write JSON (numpy values converted, NaN as null) atomically."""
-    p = Path(path)
-    tmp = p.with_name(p.name + ".tmp")
-    tmp.write_text(json.dumps(_jsonable(obj), indent=2) + "\n")
-    os.replace(tmp, p)
+    atomic_write_bytes(path, (json.dumps(_jsonable(obj), indent=2) + "\n").encode())
 
 
 def to_jsonable(obj: Any) -> Any:
