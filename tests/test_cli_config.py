@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
+import re
 
 import pytest
 
@@ -58,15 +60,41 @@ def test_eval_shares_the_function_and_its_noise_is_the_flow_noise() -> None:
 @pytest.mark.parametrize(
     ("argv", "pattern"),
     [
-        (("--width", "8"), "16x16"),
-        (("--noise", "-1"), "noise_std"),
-        (("--camera-distance", "0.01"), "distance_m"),
-        (("--max-nudges", "0"), "max_nudges"),
+        (("--width", "8"), "argument --width: must be an integer in \\[16, 4096\\], got 8"),
+        (("--noise", "-1"), "argument --noise: must be a finite number in \\[0, 255\\]"),
+        (("--noise", "nan"), "argument --noise: .*got 'nan'"),
+        (("--blur", "inf"), "argument --blur: .*got 'inf'"),
+        (("--camera-distance", "0.01"), "argument --camera-distance: .*\\(0.05, 5\\]"),
+        (("--max-nudges", "0"), "argument --max-nudges: must be an integer in \\[1, 200\\]"),
+        (("--seed", "-1"), "argument --seed: must be an integer"),
+        (("--count", "1000"), "argument --count: must be an integer in \\[1, 30\\]"),
     ],
 )
-def test_bad_values_raise_value_error_naming_them(argv: tuple[str, ...], pattern: str) -> None:
+def test_bad_values_are_refused_by_the_parser_naming_the_option(
+    argv: tuple[str, ...], pattern: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    with pytest.raises(SystemExit) as exc:
+        _parse("run", "--out", "x", *argv)
+    assert exc.value.code == 2
+    assert re.search(pattern, capsys.readouterr().err.strip().splitlines()[-1])
+
+
+@pytest.mark.parametrize(
+    ("given", "pattern"),
+    [
+        ({"width": 8}, "16x16"),
+        ({"width": 5000}, "too large"),
+        ({"sensor_noise": -1.0}, "noise_std"),
+        ({"sensor_noise": float("nan")}, "noise_std must be a finite number"),
+        ({"blur": float("inf")}, "blur_px must be a finite number"),
+        ({"camera_distance": 0.01}, "distance_m"),
+        ({"max_nudges": 0}, "max_nudges"),
+    ],
+)
+def test_the_configs_validate_what_bypasses_the_parser(given: dict, pattern: str) -> None:
+    args = argparse.Namespace(**given)
     with pytest.raises(ValueError, match=pattern):
-        configs_from_args(_parse("run", "--out", "x", *argv))
+        configs_from_args(args)
 
 
 def test_choices_are_the_registries_keys(capsys: pytest.CaptureFixture[str]) -> None:

@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
+from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
@@ -23,12 +25,69 @@ if TYPE_CHECKING:
     from nudgeseg.sim.world import WorldConfig
 
 __all__ = [
+    "MAX_NUDGES",
+    "MAX_SEED",
     "add_method_args",
+    "bounded_float",
+    "bounded_int",
     "add_world_args",
     "configs_from_args",
     "method_config_from_args",
     "world_config_from_args",
 ]
+
+MAX_SEED = 2**32 - 1  # seeds are NumPy SeedSequence entropy; keep them to 32 bits
+MAX_NUDGES = 200  # a budget beyond this is a typo (the paper's runs end within 15)
+
+
+def bounded_int(name: str, lo: int, hi: int) -> Callable[[str], int]:
+    """An argparse ``type=``: an integer in ``[lo, hi]``. argparse puts the option's
+    name before the message (``argument --seed: must be ...``); ``name`` names the
+    converter in argparse's other messages.
+
+    ``1e3`` and ``2.5`` are refused: a count or seed is written as an integer.
+    """
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text.strip(), 10)
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"must be an integer in [{lo}, {hi}], got {text!r}"
+            ) from None
+        if not lo <= value <= hi:
+            raise argparse.ArgumentTypeError(
+                f"must be an integer in [{lo}, {hi}], got {value}"
+            )
+        return value
+
+    parse.__name__ = f"integer {name}"
+    return parse
+
+
+def bounded_float(
+    name: str, lo: float, hi: float, *, lo_open: bool = False
+) -> Callable[[str], float]:
+    """An argparse ``type=``: a finite number in ``[lo, hi]`` (``(lo, hi]`` with
+    ``lo_open``); NaN and infinities are refused (argparse names the option)."""
+    span = f"{'(' if lo_open else '['}{lo:g}, {hi:g}]"
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"must be a number in {span}, got {text!r}"
+            ) from None
+        low_ok = value > lo if lo_open else value >= lo
+        if not math.isfinite(value) or not low_ok or value > hi:
+            raise argparse.ArgumentTypeError(
+                f"must be a finite number in {span}, got {text!r}"
+            )
+        return value
+
+    parse.__name__ = f"number {name}"
+    return parse
 
 
 def add_world_args(parser: Any, *, sensor: bool = True) -> None:
@@ -37,13 +96,25 @@ def add_world_args(parser: Any, *, sensor: bool = True) -> None:
 
     ``parser`` is an :class:`argparse.ArgumentParser` or an argument group of one.
     """
-    parser.add_argument("--width", type=int, default=800, help="image width, pixels")
-    parser.add_argument("--height", type=int, default=600, help="image height, pixels")
+    from nudgeseg.sim.world import MAX_IMAGE_SIDE
+
+    parser.add_argument(
+        "--width",
+        type=bounded_int("--width", 16, MAX_IMAGE_SIDE),
+        default=800,
+        help="image width, pixels",
+    )
+    parser.add_argument(
+        "--height",
+        type=bounded_int("--height", 16, MAX_IMAGE_SIDE),
+        default=600,
+        help="image height, pixels",
+    )
     if not sensor:
         return
     parser.add_argument(
         "--camera-distance",
-        type=float,
+        type=bounded_float("--camera-distance", 0.05, 5.0, lo_open=True),
         default=None,
         help="camera distance from the pile, m (default: per object set)",
     )
@@ -51,11 +122,16 @@ def add_world_args(parser: Any, *, sensor: bool = True) -> None:
         "--noise",
         dest="sensor_noise",
         metavar="STD",
-        type=float,
+        type=bounded_float("--noise", 0.0, 255.0),
         default=1.0,
         help="sensor noise std, grey levels",
     )
-    parser.add_argument("--blur", type=float, default=0.0, help="motion blur length, pixels")
+    parser.add_argument(
+        "--blur",
+        type=bounded_float("--blur", 0.0, 100.0),
+        default=0.0,
+        help="motion blur length, pixels",
+    )
 
 
 def add_method_args(
@@ -65,7 +141,12 @@ def add_method_args(
     ``variants``, the method's variants: ``--paper`` (the method as printed),
     ``--without ADDITION`` (repeatable) and ``--policy``, their choices the registries'
     keys. ``eval`` has no variants: its methods are the variants."""
-    parser.add_argument("--max-nudges", type=int, default=None, help=budget_help)
+    parser.add_argument(
+        "--max-nudges",
+        type=bounded_int("--max-nudges", 1, MAX_NUDGES),
+        default=None,
+        help=budget_help,
+    )
     if not variants:
         return
     from nudgeseg.perception.loop import ADDITIONS

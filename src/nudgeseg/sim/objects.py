@@ -40,6 +40,11 @@ MESH_SUFFIXES = (".obj", ".msh")
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 
 
+MAX_OBJECTS_PER_SCENE = 30  # Table I's scenes hold 4-9; 1000 ran past 5 min at 3.3 GB
+MAX_TEXTURE_SIDE = 16384  # texels; larger files are refused before they are decoded
+MAX_MASS_KG = 100.0  # an object the probe can nudge
+
+
 class ObjectFolderError(ValueError):
     """An object folder, mesh or texture that does not fit the object-folder format."""
 
@@ -131,6 +136,11 @@ def _load_texture_cached(path: str, mtime: float, max_size: int) -> NDArray[np.u
 
     try:
         with Image.open(path) as src:
+            if max(src.size) > MAX_TEXTURE_SIDE:
+                raise ObjectFolderError(
+                    f"{path}: texture is {src.size[0]}x{src.size[1]} texels; at most "
+                    f"{MAX_TEXTURE_SIDE} a side (YCB scans are 4096)"
+                )
             im = src.convert("RGB")
             if max(im.size) > max_size:
                 f = max_size / max(im.size)
@@ -139,6 +149,13 @@ def _load_texture_cached(path: str, mtime: float, max_size: int) -> NDArray[np.u
                     Image.Resampling.BOX,
                 )
             arr = np.asarray(im, dtype=np.uint8).copy()
+    except ObjectFolderError:
+        raise
+    except Image.DecompressionBombError as exc:
+        raise ObjectFolderError(
+            f"{path}: texture is too large to decode safely ({exc}); at most "
+            f"{MAX_TEXTURE_SIDE} texels a side"
+        ) from exc
     except (OSError, UnidentifiedImageError, ValueError) as exc:
         raise ObjectFolderError(f"{path}: texture will not load ({exc})") from exc
     arr.setflags(write=False)
@@ -216,11 +233,24 @@ def scan_object_folder(path: str | Path) -> list[FolderObject]:
             images = sorted(p for p in sub.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
             texture_file = images[0] if len(images) == 1 else None
         scale = meta.get("scale", 1.0)
-        if not isinstance(scale, int | float) or not np.isfinite(scale) or scale <= 0:
+        if (
+            isinstance(scale, bool)
+            or not isinstance(scale, int | float)
+            or not np.isfinite(scale)
+            or scale <= 0
+        ):
             raise ObjectFolderError(f"{meta_path}: scale must be a positive number, got {scale!r}")
         mass = meta.get("mass_kg")
-        if mass is not None and (not isinstance(mass, int | float) or not mass > 0):
-            raise ObjectFolderError(f"{meta_path}: mass_kg must be positive, got {mass!r}")
+        if mass is not None and (
+            isinstance(mass, bool)
+            or not isinstance(mass, int | float)
+            or not np.isfinite(mass)
+            or not 0 < mass <= MAX_MASS_KG
+        ):
+            raise ObjectFolderError(
+                f"{meta_path}: mass_kg must be a finite number in (0, {MAX_MASS_KG:g}] kg, "
+                f"got {mass!r}"
+            )
         name = str(meta.get("name", sub.name))
         objects.append(FolderObject(name, mesh_file, texture_file, float(scale), mass))
     return objects
@@ -317,8 +347,8 @@ class ObjectSet:
         """Draw ``count`` objects (or a count from ``count_range``) and group glued pairs."""
         if count is None:
             count = int(rng.integers(self.count_range[0], self.count_range[1] + 1))
-        if count < 1:
-            raise ValueError(f"object count must be at least 1, got {count}")
+        if not 1 <= count <= MAX_OBJECTS_PER_SCENE:
+            raise ValueError(f"object count must be in [1, {MAX_OBJECTS_PER_SCENE}], got {count}")
         if self.needs_folder and folder is None:
             raise ValueError(
                 f"object set {self.name!r} reads scanned objects from a folder: pass "
@@ -420,6 +450,11 @@ def resolve_object_set(
     """Turn ``--objects`` (a registered name or a folder path) into a set and its folder."""
     import os
 
+    if not objects.strip():
+        raise ValueError(
+            f"the object set is empty: choose one of {sorted(OBJECT_SETS)} or give a path to "
+            "an object folder"
+        )
     if objects in OBJECT_SETS:
         oset = OBJECT_SETS[objects]
         folder = None

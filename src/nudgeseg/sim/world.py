@@ -7,6 +7,7 @@ tool tip, the camera) so that no caller indexes ``qpos`` by hand.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from dataclasses import dataclass, field
 
@@ -24,6 +25,15 @@ from nudgeseg.sim.render import OffscreenRenderer  # noqa: E402
 
 # OpenCV camera axes (x right, y down, z forward) to MuJoCo's (x right, y up, -z forward).
 _CV_TO_MJ = np.diag([1.0, -1.0, -1.0])
+
+
+MAX_IMAGE_SIDE = 4096  # pixels; a side beyond this is refused before anything is rendered
+MAX_IMAGE_PIXELS = 3840 * 2160  # a frame costs ~170 bytes a pixel over a trial (13 GB at 75 MP)
+
+
+def _finite(name: str, value: object) -> None:
+    if isinstance(value, bool) or not isinstance(value, int | float) or not np.isfinite(value):
+        raise ValueError(f"{name} must be a finite number, got {value!r}")
 
 
 class SceneFault(RuntimeError):
@@ -50,8 +60,23 @@ class CameraConfig:
 
     def validate(self) -> None:
         """Raise ValueError naming the first bad value."""
+        for name in ("width", "height"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int | np.integer):
+                raise ValueError(f"camera {name} must be an integer, got {value!r}")
         if self.width < 16 or self.height < 16:
             raise ValueError(f"camera size must be at least 16x16, got {self.width}x{self.height}")
+        if max(self.width, self.height) > MAX_IMAGE_SIDE or (
+            self.width * self.height > MAX_IMAGE_PIXELS
+        ):
+            raise ValueError(
+                f"camera size {self.width}x{self.height} is too large: at most "
+                f"{MAX_IMAGE_SIDE} pixels a side and {MAX_IMAGE_PIXELS} pixels (3840x2160)"
+            )
+        for name in ("hfov_deg", "tilt_deg", "azimuth_deg", "noise_std", "blur_px"):
+            _finite(f"camera {name}", getattr(self, name))
+        if self.distance_m is not None:
+            _finite("camera distance_m", self.distance_m)
         if not 10.0 <= self.hfov_deg <= 150.0:
             raise ValueError(f"camera hfov_deg must be in [10, 150], got {self.hfov_deg}")
         if self.distance_m is not None and not self.distance_m > 0.05:
@@ -64,6 +89,14 @@ class CameraConfig:
         if self.noise_std < 0 or self.blur_px < 0:
             raise ValueError(
                 f"noise_std and blur_px must be >= 0, got {self.noise_std}, {self.blur_px}"
+            )
+        if self.noise_std > 255:
+            raise ValueError(
+                f"camera noise_std must be at most 255 grey levels, got {self.noise_std}"
+            )
+        if self.blur_px > self.width:
+            raise ValueError(
+                f"camera blur_px must not exceed the image width {self.width}, got {self.blur_px}"
             )
 
     @property
@@ -104,6 +137,16 @@ class WorldConfig:
     def validate(self) -> None:
         """Raise ValueError naming the first bad value."""
         self.camera.validate()
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, float):
+                _finite(f.name, value)
+        if not 16 <= self.max_texture_size <= 16384:
+            raise ValueError(
+                f"max_texture_size must be in [16, 16384], got {self.max_texture_size}"
+            )
+        if not 0 <= self.shadow_size <= 16384:
+            raise ValueError(f"shadow_size must be in [0, 16384], got {self.shadow_size}")
         if not self.table_half_size_m > self.pile_radius_m + 0.05:
             raise ValueError(f"table_half_size_m too small: {self.table_half_size_m}")
         if not 0 < self.timestep_s <= 0.01:
