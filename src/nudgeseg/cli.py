@@ -12,17 +12,27 @@ import numpy as np
 
 
 def _add_scene_args(p: argparse.ArgumentParser) -> None:
-    from nudgeseg.cli_config import add_world_args
+    from nudgeseg.cli_config import MAX_SEED, add_world_args, bounded_int
     from nudgeseg.robot.sim_robot import ROBOTS
-    from nudgeseg.sim.objects import OBJECT_SETS
+    from nudgeseg.sim.objects import MAX_OBJECTS_PER_SCENE, OBJECT_SETS
 
     p.add_argument(
         "--objects",
         default="rocks",
         help=f"object set ({', '.join(OBJECT_SETS)}) or an object folder",
     )
-    p.add_argument("--seed", type=int, default=0, help="scene seed (object choice, count, pile)")
-    p.add_argument("--count", type=int, default=None, help="number of objects (default: drawn)")
+    p.add_argument(
+        "--seed",
+        type=bounded_int("--seed", 0, MAX_SEED),
+        default=0,
+        help="scene seed (object choice, count, pile)",
+    )
+    p.add_argument(
+        "--count",
+        type=bounded_int("--count", 1, MAX_OBJECTS_PER_SCENE),
+        default=None,
+        help=f"number of objects, at most {MAX_OBJECTS_PER_SCENE} (default: drawn)",
+    )
     p.add_argument("--robot", default="arm", choices=tuple(ROBOTS), help="embodiment")
     p.add_argument("--ycb-dir", default=None, help="folder of YCB objects (or $NUDGESEG_YCB_DIR)")
     add_world_args(p)
@@ -39,18 +49,23 @@ def cmd_scene(args: argparse.Namespace) -> int:
     from nudgeseg import io, viz
     from nudgeseg.cli_config import world_config_from_args
     from nudgeseg.robot.sim_robot import SimRobot
+    from nudgeseg.sim.gl import require_renderer
     from nudgeseg.sim.scene import make_world
 
-    out = io.ensure_dir(args.out)
+    world_config = world_config_from_args(args)
+    cam = world_config.camera
+    io.check_output_dir(args.out, need_bytes=_SCENE_BYTES_PER_PIXEL * cam.width * cam.height)
+    require_renderer()
     t0 = time.perf_counter()
     world, faults = make_world(
         args.objects,
         args.seed,
         count=args.count,
         ycb_dir=args.ycb_dir,
-        config=world_config_from_args(args),
+        config=world_config,
         on_fault=args.on_fault,
     )
+    out = io.ensure_dir(args.out)
     for f in faults:
         print(f"retried: {f}", file=sys.stderr)
     robot = SimRobot(world, args.robot, seed=args.seed)
@@ -62,9 +77,9 @@ def cmd_scene(args: argparse.Namespace) -> int:
     io.write_png(out / "frame1.png", f1.image)
     io.write_png(out / "labels0.png", oracle.labels(f0.index))
     io.write_png(out / "labels1.png", oracle.labels(f1.index))
-    np.save(out / "depth0.npy", oracle.depth(f0.index))
-    np.save(out / "depth1.npy", oracle.depth(f1.index))
-    np.save(out / "flow01.npy", flow)
+    io.save_npy(out / "depth0.npy", oracle.depth(f0.index))
+    io.save_npy(out / "depth1.npy", oracle.depth(f1.index))
+    io.save_npy(out / "flow01.npy", flow)
     io.write_png(out / "valid01.png", valid)
     io.write_json(
         out / "camera.json",
@@ -109,10 +124,21 @@ def cmd_scene(args: argparse.Namespace) -> int:
 
 def cmd_run(args: argparse.Namespace) -> int:
     """Run one NudgeSeg trial end to end in the simulator and write its outputs."""
+    from nudgeseg import io
     from nudgeseg.cli_config import configs_from_args
     from nudgeseg.eval.trial import TrialSpec, run_trial
+    from nudgeseg.sim.gl import require_renderer
 
     world, method = configs_from_args(args)
+    out = Path(args.out)
+    stale = _check_run_out(
+        out, overwrite=args.overwrite, pixels=world.camera.width * world.camera.height,
+        nudges=method.max_nudges,
+    )  # fmt: skip
+    require_renderer()
+    for path in stale:
+        path.unlink()
+    io.ensure_dir(out)
     spec = TrialSpec(
         objects=args.objects,
         seed=args.seed,
@@ -128,7 +154,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         f"-> {args.out}",
         flush=True,
     )
-    outcome = run_trial(spec, out=Path(args.out), progress=True)
+    outcome = run_trial(spec, out=out, progress=True)
     s = outcome.scores
     print(
         f"done in {outcome.seconds:.1f} s: {outcome.result.n_nudges} nudges, "
@@ -139,6 +165,48 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
+_SCENE_BYTES_PER_PIXEL = 40  # frames, labels, depth and flow .npy, contact sheet
+_RUN_BYTES_PER_PIXEL = 12  # labels, final.png, run.gif, active_*.png (measured: ~8)
+_STEP_BYTES_PER_PIXEL = 4  # one step_NN.png (1.7 MB at 800x600)
+_SLACK_BYTES = 16_000_000
+
+#: What ``nudgeseg run`` writes into its folder: ``--overwrite`` removes these, and only
+#: these (a folder holding anything else is refused, so ``--out ~ --overwrite`` is safe).
+RUN_OUTPUTS: tuple[str, ...] = (
+    "labels.png", "gt_labels.png", "result.json", "steps.json", "active_uncertainty.png",
+    "active_step.png", "final.png", "run.gif", "first.png", "step_*.png",
+)  # fmt: skip
+
+
+def _check_run_out(out: Path, *, overwrite: bool, pixels: int, nudges: int) -> list[Path]:
+    """Check ``run``'s ``--out`` before any work; the files of an earlier ``run`` there
+    that ``overwrite`` is to remove. Raises ValueError on a file, an unwritable folder,
+    too little space, or a non-empty folder without ``overwrite``. Changes nothing."""
+    import fnmatch
+
+    from nudgeseg import io
+
+    need = (_RUN_BYTES_PER_PIXEL + _STEP_BYTES_PER_PIXEL * nudges) * pixels + _SLACK_BYTES
+    io.check_output_dir(out, need_bytes=need)
+    if out.is_dir():
+        present = sorted(p.name for p in out.iterdir())
+        ours = [n for n in present if any(fnmatch.fnmatch(n, g) for g in RUN_OUTPUTS)]
+        other = [n for n in present if n not in ours]
+        if present and not overwrite:
+            raise ValueError(
+                f"--out {out} is not empty ({len(present)} entries, e.g. {present[0]}); "
+                "give --overwrite to replace an earlier run there, or another folder"
+            )
+        if other:
+            shown = ", ".join(other[:3]) + (", ..." if len(other) > 3 else "")
+            raise ValueError(
+                f"--out {out} holds files nudgeseg run did not write ({shown}); "
+                "--overwrite replaces only an earlier run's files: choose another folder"
+            )
+        return [out / name for name in ours]
+    return []
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of every sub-command."""
     parser = argparse.ArgumentParser(
@@ -147,14 +215,16 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", required=True)
 
+    from nudgeseg.cli_config import bounded_float
+
     p = sub.add_parser("scene", help="build a simulated scene and write frames and ground truth")
     _add_scene_args(p)
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument(
         "--camera-move",
-        type=float,
         nargs=3,
         default=(0.03, 0.0, 0.0),
+        type=bounded_float("--camera-move", -1.0, 1.0),
         metavar=("DX", "DY", "DZ"),
         help="camera translation in its own frame, m",
     )
@@ -177,9 +247,15 @@ def build_parser() -> argparse.ArgumentParser:
         )
         add_method_args(p, variants=True)
         if name == "run":
-            p.add_argument("--out", required=True, help="output folder")
+            p.add_argument("--out", required=True, help="output folder (new or empty)")
+            p.add_argument(
+                "--overwrite",
+                action="store_true",
+                help="replace an earlier run's files in --out (nothing else there is touched)",
+            )
         else:
-            p.set_defaults(out="nudgeseg-demo", seed=3)
+            # The demo's own folder: a second demo replaces the first one's files.
+            p.set_defaults(out="nudgeseg-demo", seed=3, overwrite=True)
         p.set_defaults(func=cmd_run)
 
     from nudgeseg.eval.cli_eval import add_parsers as add_eval_parsers
@@ -191,16 +267,37 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+EXIT_OK = 0  # every requested piece of work is done
+EXIT_FAILED = 1  # the work ran but some of it failed (trials, a disk that filled up, ...)
+EXIT_BAD_INPUT = 2  # refused before any work: a bad option, folder, file or environment
+EXIT_INTERRUPTED = 130  # Ctrl-C
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the ``nudgeseg`` console script."""
-    return run_command(build_parser().parse_args(argv))
+    """Entry point of the ``nudgeseg`` console script; its exit status.
+
+    0: all done; 1: some work failed (the summary says how much and where the errors
+    are); 2: bad input, refused before any work; 130: interrupted.
+    """
+    from nudgeseg.sim.gl import set_aside_unknown_value
+
+    # A MUJOCO_GL that ``import mujoco`` rejects must not break the commands that do not
+    # render; those that do refuse it by name (nudgeseg.sim.gl.require_renderer).
+    set_aside_unknown_value()
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as exc:  # argparse: --help (0) or a bad option (2, message printed)
+        return exc.code if isinstance(exc.code, int) else EXIT_BAD_INPUT
+    return run_command(args)
 
 
 def run_command(args: argparse.Namespace) -> int:
     """Run the sub-command of parsed arguments; its exit status.
 
-    Bad input (a ``ValueError``, a bad object folder, a faulty scene, a missing file) is
-    one line on stderr and status 2; Ctrl-C is status 130.
+    Bad input (a ``ValueError``, a bad object folder, a faulty scene, a missing file, a
+    renderer that does not work) is one line on stderr and status 2. An environment
+    error during the work (a full or read-only disk, out of memory) is one line and
+    status 1. Ctrl-C is status 130.
     """
     from nudgeseg.sim.objects import ObjectFolderError
     from nudgeseg.sim.world import SceneFault
@@ -208,11 +305,20 @@ def run_command(args: argparse.Namespace) -> int:
     try:
         return int(args.func(args))
     except (ValueError, ObjectFolderError, SceneFault, FileNotFoundError) as exc:
-        print(f"nudgeseg {args.command}: error: {exc}", file=sys.stderr)
-        return 2
+        print(f"nudgeseg {args.command}: error: {_one_line(exc)}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except (OSError, MemoryError) as exc:
+        what = "out of memory" if isinstance(exc, MemoryError) else _one_line(exc)
+        print(f"nudgeseg {args.command}: failed: {type(exc).__name__}: {what}", file=sys.stderr)
+        return EXIT_FAILED
     except KeyboardInterrupt:
         print(f"nudgeseg {args.command}: interrupted", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
+
+
+def _one_line(exc: BaseException) -> str:
+    text = " ".join(str(exc).split())
+    return text if len(text) <= 400 else text[:397] + "..."
 
 
 if __name__ == "__main__":

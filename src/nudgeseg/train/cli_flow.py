@@ -12,10 +12,12 @@ from __future__ import annotations
 import argparse
 import time
 import typing
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from nudgeseg.cli_config import MAX_SEED, bounded_float, bounded_int
 from nudgeseg.perception.flow import FLOW_BACKENDS, DISConfig
 
 __all__ = ["add_parsers", "cmd_train_flow", "cmd_flow", "DIS_PRESETS", "FLOW_METHODS"]
@@ -23,16 +25,28 @@ __all__ = ["add_parsers", "cmd_train_flow", "cmd_flow", "DIS_PRESETS", "FLOW_MET
 FLOW_METHODS: tuple[str, ...] = tuple(b for b in FLOW_BACKENDS if b != "oracle")
 """Methods of the ``flow`` sub-command: the flow backends but the simulator's oracle."""
 
+MIN_FLOW_SIDE = 16  # pixels; DIS and PWC-Net need a few patches (a 1x1 image broke cv2)
+MAX_IMAGE_PIXELS = 3840 * 2160  # as the simulator's camera (nudgeseg.sim.world)
+
 DIS_PRESETS: tuple[str, ...] = typing.get_args(typing.get_type_hints(DISConfig)["preset"])
 """The DIS presets :class:`~nudgeseg.perception.flow.DISConfig` accepts."""
 
 
 def cmd_train_flow(args: argparse.Namespace) -> int:
     """Train the PWC-Net (``nudgeseg train-flow``)."""
+    from nudgeseg import io
+    from nudgeseg.sim.gl import require_renderer
     from nudgeseg.train.train_flow import FlowTrainConfig, checkpoint_path, train_flow
 
     if not args.minutes > 0:
         raise ValueError(f"--minutes must be > 0, got {args.minutes}")
+    out_path = Path(args.out)
+    if out_path.is_dir():
+        raise ValueError(f"--out {out_path} is a folder; give a weights file such as weights.pt")
+    io.check_output_dir(out_path.parent, what="--out's folder")
+    if args.cache is not None:
+        io.check_output_dir(args.cache, what="--cache")
+    require_renderer()
     kwargs: dict[str, Any] = {"threads": args.threads}
     if args.cache is not None:
         kwargs["cache_dir"] = args.cache
@@ -63,8 +77,16 @@ def cmd_flow(args: argparse.Namespace) -> int:
         raise ValueError(f"--weights applies to --method pwc only, not {method!r}")
     if method != "dis" and args.preset is not None:
         raise ValueError(f"--preset applies to --method dis only, not {method!r}")
+    io.check_output_dir(args.out)
     a = io.read_image(args.image_a)
     b = io.read_image(args.image_b)
+    for name, img in ((args.image_a, a), (args.image_b, b)):
+        h, w = img.shape[:2]
+        if min(h, w) < MIN_FLOW_SIDE or h * w > MAX_IMAGE_PIXELS:
+            raise ValueError(
+                f"image {name} is {w}x{h}: flow needs at least {MIN_FLOW_SIDE}x{MIN_FLOW_SIDE} "
+                f"and at most {MAX_IMAGE_PIXELS} pixels"
+            )
     if a.shape != b.shape:
         raise ValueError(
             f"images must have the same size: {args.image_a} is {a.shape[1]}x{a.shape[0]}, "
@@ -83,8 +105,8 @@ def cmd_flow(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     result = estimator.estimate_images(a, b)
     seconds = time.perf_counter() - t0
-    np.save(out / "flow.npy", result.flow.astype(np.float32))
-    np.save(out / "uncertainty.npy", result.uncertainty.astype(np.float32))
+    io.save_npy(out / "flow.npy", result.flow.astype(np.float32))
+    io.save_npy(out / "uncertainty.npy", result.uncertainty.astype(np.float32))
     io.write_png(out / "flow.png", viz.flow_to_color(result.flow))
     io.write_png(out / "uncertainty.png", viz.colormap(result.uncertainty))
     mag = np.linalg.norm(result.flow, axis=-1)
@@ -105,15 +127,35 @@ def add_parsers(subparsers: Any) -> None:
     p.add_argument("--out", required=True, help="weights file to write, e.g. weights.pt")
     p.add_argument(
         "--minutes",
-        type=float,
+        type=bounded_float("--minutes", 0.0, 10_000.0, lo_open=True),
         required=True,
         help="total training time, minutes (a resumed run continues up to this total)",
     )
     p.add_argument("--cache", default=None, help="folder of cached simulator pairs")
-    p.add_argument("--pairs", type=int, default=None, help="simulator pairs to cache and use")
-    p.add_argument("--batch-size", type=int, default=None, help="pairs per training step")
-    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
-    p.add_argument("--seed", type=int, default=0, help="seed of sampling and initial weights")
+    p.add_argument(
+        "--pairs",
+        type=bounded_int("--pairs", 1, 1_000_000),
+        default=None,
+        help="simulator pairs to cache and use",
+    )
+    p.add_argument(
+        "--batch-size",
+        type=bounded_int("--batch-size", 1, 4096),
+        default=None,
+        help="pairs per training step",
+    )
+    p.add_argument(
+        "--threads",
+        type=bounded_int("--threads", 1, 1024),
+        default=1,
+        help="torch threads (default 1)",
+    )
+    p.add_argument(
+        "--seed",
+        type=bounded_int("--seed", 0, MAX_SEED),
+        default=0,
+        help="seed of sampling and initial weights",
+    )
     p.add_argument(
         "--no-resume", action="store_true", help="start afresh even if <out>.ckpt exists"
     )
