@@ -79,11 +79,12 @@ def test_report_of_constructed_results(tmp_path: Path) -> None:
             _row("rocks", 0, "nudgeseg", 0.2),
             _row("rocks", 1, "nudgeseg", 0.4, nudges=6),
             _row("rocks", 2, "nudgeseg", None, status="error", error="RuntimeError: sim fault"),
-            _row("rocks", 0, "passive-fh", 0.1),
+            _row("rocks", 0, "passive-fh", None, status="error", error="OSError: disk full"),
             _row("rocks", 0, "nudgeseg", 0.9, noise="A30"),
         ]
     )
-    rf.append([_row("rocks", 0, "passive-fh", 0.3)])  # a retried key: the newest line counts
+    # A retried key: the retry counts (a later line can replace a failure, never a success).
+    rf.append([_row("rocks", 0, "passive-fh", 0.3)])
     rep = write_report(tmp_path)
     md = rep.markdown.read_text()
     table_i = re.search(r"^\| Rocks \| 5-7 \| 5-7 \|.*$", md, flags=re.M)
@@ -92,7 +93,7 @@ def test_report_of_constructed_results(tmp_path: Path) -> None:
     assert "| 6.0 ± 0.0 | 5.0 ± 12.7 | 5.2 | 2 (1 failed) |" in table_i.group(0)
     iou_ii = md.split("### Table II (a)")[1].split("###")[0]
     assert "| Rocks | 0.30 ± 1.27 | 0.87 |" in iou_ii  # ours, then the paper's NudgeSeg
-    assert "| 0.30 |" in iou_ii  # passive-fh: the retried line (0.3), not the first (0.1)
+    assert "| 0.30 |" in iou_ii  # passive-fh: the retried line (0.3), not the failure
     assert "### Table III: Rocks" in md and "| 0.90 |" in md.split("### Table III")[1]
     assert "| 25.0 ± 0.0 |" in md  # UOIS overlap F in percent
     assert "sim fault" in md

@@ -39,6 +39,7 @@ from nudgeseg.eval.runner import (
     plan_jobs,
     row_key,
     run_eval,
+    settings_hash,
 )
 from nudgeseg.eval.sequences import EVAL_SEED_BASE, TUNING_SEEDS, resolve_sequence, trial_seed
 from nudgeseg.perception.loop import ADDITIONS, NudgeSegConfig
@@ -261,14 +262,28 @@ def test_failed_trials_are_recorded_and_the_run_goes_on(
 
 def test_a_folder_keeps_one_set_of_settings_and_one_writer(tmp_path: Path) -> None:
     rf = ResultsFile(tmp_path / RESULTS_NAME)
-    rf.append(
-        [{"sequence": "rocks", "trial": 0, "method": "nudgeseg", "noise": "none", "status": "ok"}]
-    )
+    row = {"sequence": "rocks", "trial": 0, "method": "nudgeseg", "noise": "none", "status": "ok"}
+    rf.append([row | {"settings_hash": settings_hash(SMALL)}])
     block = [Block(("rocks",), ("nudgeseg",))]
     assert run_eval(tmp_path, block, trials=1, settings=SMALL, progress=False).jobs == 0
     other = dataclasses.replace(SMALL, robot="quadrotor")
     with pytest.raises(ValueError, match="other settings.*robot"):
         run_eval(tmp_path, block, trials=1, settings=other, progress=False)
+    # Without run.json the lines' own settings hash still refuses other settings.
+    (tmp_path / "run.json").unlink()
+    bigger = dataclasses.replace(
+        SMALL, world=WorldConfig(camera=CameraConfig(width=320, height=240))
+    )
+    with pytest.raises(ValueError, match="results of other settings.*settings hash"):
+        run_eval(tmp_path, block, trials=1, settings=bigger, progress=False)
+    assert run_eval(tmp_path, block, trials=1, settings=SMALL, progress=False).jobs == 0
+    # A line without a hash in a folder without run.json has unknown settings.
+    rf.append([row | {"trial": 1}])
+    (tmp_path / "run.json").unlink()
+    with pytest.raises(ValueError, match="run.json is missing"):
+        run_eval(tmp_path, block, trials=2, settings=SMALL, progress=False)
+    rf.path.write_text(rf.path.read_text().splitlines()[0] + "\n")
+    assert run_eval(tmp_path, block, trials=1, settings=SMALL, progress=False).jobs == 0
     # A changed default deep in a config is named, with both values.
     was = SMALL.method.policy.tau_kappa
     policy = dataclasses.replace(SMALL.method.policy, tau_kappa=was + 8.0)

@@ -23,9 +23,10 @@ __all__ = ["add_parsers", "build_settings", "build_blocks", "cmd_eval", "cmd_rep
 
 
 def _add_eval_args(p: argparse.ArgumentParser) -> None:
-    from nudgeseg.cli_config import add_method_args, add_world_args
+    from nudgeseg.cli_config import add_method_args, add_world_args, bounded_int
     from nudgeseg.eval.methods import METHODS
-    from nudgeseg.eval.sequences import DEFAULT_TRIALS, SEQUENCES
+    from nudgeseg.eval.runner import MAX_WORKERS
+    from nudgeseg.eval.sequences import DEFAULT_TRIALS, MAX_TRIALS, SEQUENCES
     from nudgeseg.robot.sim_robot import ROBOTS
 
     what = p.add_argument_group("what to run")
@@ -44,7 +45,10 @@ def _add_eval_args(p: argparse.ArgumentParser) -> None:
         "the flow-noise study on grassmoss (Table III)",
     )
     what.add_argument(
-        "--trials", type=int, default=DEFAULT_TRIALS, help="trials per sequence (seeds 1000+)"
+        "--trials",
+        type=bounded_int("--trials", 1, MAX_TRIALS),
+        default=DEFAULT_TRIALS,
+        help="trials per sequence (seeds 1000+)",
     )
     what.add_argument(
         "--methods",
@@ -60,7 +64,12 @@ def _add_eval_args(p: argparse.ArgumentParser) -> None:
     )
     how = p.add_argument_group("how to run")
     how.add_argument("--out", required=True, help="run folder (results.jsonl, trials/, report)")
-    how.add_argument("--workers", type=int, default=1, help="worker processes (1 = this one)")
+    how.add_argument(
+        "--workers",
+        type=bounded_int("--workers", 1, MAX_WORKERS),
+        default=1,
+        help="worker processes (1 = this one)",
+    )
     how.add_argument(
         "--ray",
         default=None,
@@ -68,7 +77,10 @@ def _add_eval_args(p: argparse.ArgumentParser) -> None:
         help="run on a Ray cluster at ADDRESS ('auto', 'ray://host:10001') or 'local'",
     )
     how.add_argument(
-        "--retry-failed", action="store_true", help="run trials again that failed before"
+        "--retry-failed",
+        action="store_true",
+        help="run every trial again that failed before (by default only those whose failure "
+        "was an error of the machine, such as a full disk, are run again)",
     )
     how.add_argument("--no-progress", action="store_true", help="no progress bar")
     how.add_argument("--no-report", action="store_true", help="do not write the report at the end")
@@ -94,9 +106,11 @@ def add_parsers(subparsers: Any) -> None:
 
     r = subparsers.add_parser("report", help="write report.md / report.html of a run folder")
     r.add_argument("dir", help="run folder written by 'nudgeseg eval'")
+    from nudgeseg.cli_config import bounded_int
+
     r.add_argument(
         "--gallery-limit",
-        type=int,
+        type=bounded_int("--gallery-limit", 0, 1_000_000),
         default=None,
         help="at most this many trials in the HTML gallery (default all), worst first",
     )
@@ -172,13 +186,19 @@ def build_blocks(args: argparse.Namespace) -> tuple[Any, ...]:
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    """Run the evaluation the arguments describe; write the report unless told not to."""
-    from nudgeseg.eval.runner import run_eval
+    """Run the evaluation the arguments describe; write the report unless told not to.
+
+    Exit status 0 if every planned trial has a result, 1 if any failed (now or in an
+    earlier run, not retried); bad input is refused before any work (2).
+    """
+    from nudgeseg.eval.runner import RESULTS_NAME, run_eval
+    from nudgeseg.sim.gl import require_renderer
 
     if args.trials < 1:
         raise ValueError(f"--trials must be >= 1, got {args.trials}")
     settings = build_settings(args)
     blocks = build_blocks(args)
+    require_renderer()
     summary = run_eval(
         args.out,
         blocks,
@@ -190,24 +210,51 @@ def cmd_eval(args: argparse.Namespace) -> int:
         progress=not args.no_progress,
         argv=sys.argv,
     )
+    for line in summary.problems:
+        print(f"nudgeseg eval: warning: {line}", file=sys.stderr)
+    retried = (
+        f", {summary.retried} of them failed before and were retried" if summary.retried else ""
+    )
     print(
         f"nudgeseg eval: {summary.planned_keys} trials planned, {summary.skipped_keys} already "
-        f"done, {summary.written} run now ({summary.failed} failed) in {summary.seconds:.1f} s "
-        f"-> {summary.out}/results.jsonl",
+        f"done, {summary.written} run now ({summary.failed} failed{retried}) in "
+        f"{summary.seconds:.1f} s -> {summary.out}/results.jsonl",
         flush=True,
     )
+    if summary.failed_before:
+        print(
+            f"nudgeseg eval: {summary.failed_before} planned trials failed in an earlier run "
+            "and were not run again (their failure is a property of the scene or method); "
+            "--retry-failed runs them again",
+            file=sys.stderr,
+        )
+    if summary.failed_total:
+        print(
+            f"nudgeseg eval: {summary.failed_total} of {summary.planned_keys} trials failed; "
+            f'their errors are the lines with "status": "error" in {summary.out / RESULTS_NAME}',
+            file=sys.stderr,
+            flush=True,
+        )
     if not args.no_report:
         from nudgeseg.eval.report import write_report
 
         rep = write_report(summary.out)
         print(f"report: {rep.markdown} and {rep.html}")
-    return 0
+    return summary.exit_status
 
 
 def cmd_report(args: argparse.Namespace) -> int:
     """Write ``report.md``, ``report.html`` and the plots of a run folder."""
+    from nudgeseg import io
     from nudgeseg.eval.report import write_report
+    from nudgeseg.eval.runner import RESULTS_NAME, ResultsFile
 
+    if Path(args.dir).is_dir():
+        io.check_output_dir(args.dir, what="the run folder")
+        rf = ResultsFile(Path(args.dir) / RESULTS_NAME)
+        rf.latest()
+        for line in rf.problems():
+            print(f"nudgeseg report: warning: {line}", file=sys.stderr)
     rep = write_report(args.dir, gallery_limit=args.gallery_limit)
     print(f"report of {rep.rows} results: {rep.markdown} and {rep.html}")
     return 0

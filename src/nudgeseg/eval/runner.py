@@ -45,16 +45,20 @@ process writes them and the result lines. Every Ray node needs ``nudgeseg`` inst
 
 from __future__ import annotations
 
+import builtins
 import contextlib
 import dataclasses
 import datetime as _dt
 import fcntl
+import hashlib
 import json
 import os
 import shutil
+import signal
 import socket
 import sys
 import tempfile
+import threading
 import time
 import traceback
 from collections.abc import Iterable, Iterator, Sequence
@@ -82,6 +86,7 @@ from nudgeseg.eval.methods import (
 )
 from nudgeseg.eval.sequences import (
     DEFAULT_TRIALS,
+    MAX_TRIALS,
     TABLE_SEQUENCES,
     SequenceSpec,
     resolve_sequence,
@@ -112,6 +117,7 @@ KEY_FIELDS = ("sequence", "trial", "method", "noise")
 Key = tuple[str, int, str, str]
 _TRACEBACK_LINES = 12  # lines of a failure's traceback kept in its result line
 _WORKER_CRASH_RETRIES = 1  # times a job whose worker died is run again
+MAX_WORKERS = 256  # worker processes on one machine
 
 
 def row_key(row: dict[str, Any]) -> Key:
@@ -252,6 +258,43 @@ def _now() -> str:
     return _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
 
 
+def settings_hash(settings: EvalSettings) -> str:
+    """A short hash of ``settings.fingerprint()``, recorded in every result line so that a
+    line can be matched to its settings even without ``run.json``."""
+    text = json.dumps(io.to_jsonable(settings.fingerprint()), sort_keys=True, allow_nan=False)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+#: Exceptions that say something about the machine, not about the trial: a rerun after
+#: the cause is fixed may well succeed, so a restart runs these trials again by default.
+ENVIRONMENT_ERRORS: tuple[type[BaseException], ...] = (OSError, MemoryError, BrokenProcessPool)
+
+
+class WorkerDied(RuntimeError):
+    """The worker process running a trial died (a crash in native code, a kill)."""
+
+
+def failure_class(exc: BaseException) -> str:
+    """``"environment"`` for an error of the machine (disk, memory, a dead worker), else
+    ``"trial"`` (a property of the scene or method: a SceneFault after its retries, a
+    ValueError of the method, a bug)."""
+    if isinstance(exc, ENVIRONMENT_ERRORS + (WorkerDied,)):
+        return "environment"
+    return "trial"
+
+
+def _row_failure_class(row: dict[str, Any]) -> str:
+    """The failure class of an error line; older lines without one are classed by the
+    exception name their ``error`` starts with."""
+    if row.get("failure") in ("environment", "trial"):
+        return str(row["failure"])
+    name = str(row.get("error") or "").split(":", 1)[0].strip()
+    exc = getattr(builtins, name, None)
+    if isinstance(exc, type) and issubclass(exc, (OSError, MemoryError)):
+        return "environment"
+    return "trial"
+
+
 def _row(job: Job, method: str) -> dict[str, Any]:
     return {
         "sequence": job.sequence.name,
@@ -266,6 +309,7 @@ def _row(job: Job, method: str) -> dict[str, Any]:
         "trial_dir": trial_dir(job.sequence.name, job.trial, method, job.noise.key),
         "host": socket.gethostname(),
         "pid": os.getpid(),
+        "settings_hash": settings_hash(job.settings),
     }
 
 
@@ -306,6 +350,7 @@ def _error_row(
         nudges=None,
         seconds=seconds,
         error=f"{prefix}{type(exc).__name__}: {exc}",
+        failure=failure_class(exc),
         traceback="\n".join(lines[-_TRACEBACK_LINES:]),
         finished_at=_now(),
     )
@@ -317,6 +362,27 @@ def _fresh_dir(path: Path) -> Path:
     if path.is_dir():
         shutil.rmtree(path)
     return io.ensure_dir(path)
+
+
+def _active_with_pictures(spec: Any, folder: Path) -> tuple[Any, str | None]:
+    """Run an active trial that writes its pictures into ``folder``; the outcome and,
+    if a picture could not be written, that error.
+
+    ``run_trial`` writes its pictures after the scores are known but raises on a failed
+    write and so loses them; the trial is then run again (it is deterministic) without
+    pictures, so a full disk costs the pictures, never the result. (A ``run_trial`` that
+    returned its outcome beside a write error would save the second run.)
+    """
+    try:
+        folder = _fresh_dir(folder)
+        outcome = run_trial(spec, out=folder, step_pictures=False)
+    except OSError as exc:
+        return run_trial(spec), f"{type(exc).__name__}: {exc}"
+    try:
+        write_active_pictures(outcome, folder)
+    except OSError as exc:
+        return outcome, f"{type(exc).__name__}: {exc}"
+    return outcome, None
 
 
 def execute_job(job: Job, out: str | Path) -> list[dict[str, Any]]:
@@ -336,10 +402,14 @@ def execute_job(job: Job, out: str | Path) -> list[dict[str, Any]]:
             continue
         t0 = time.perf_counter()
         try:
-            folder = _fresh_dir(out / trial_dir(job.sequence.name, job.trial, m, job.noise.key))
-            outcome = run_trial(method_spec(m, base), out=folder, step_pictures=False)
-            write_active_pictures(outcome, folder)
-            rows.append(_ok_row(job, m, active_run(outcome)))
+            outcome, picture_error = _active_with_pictures(
+                method_spec(m, base),
+                out / trial_dir(job.sequence.name, job.trial, m, job.noise.key),
+            )
+            row = _ok_row(job, m, active_run(outcome))
+            if picture_error is not None:
+                row["picture_error"] = picture_error
+            rows.append(row)
             if m == "nudgeseg":
                 shared = outcome
         except Exception as exc:  # noqa: BLE001 - recorded, the run goes on
@@ -367,10 +437,17 @@ def execute_job(job: Job, out: str | Path) -> list[dict[str, Any]]:
         t1 = time.perf_counter()
         try:
             pr = run_passive(m, frames)
-            folder = _fresh_dir(out / trial_dir(job.sequence.name, job.trial, m, job.noise.key))
-            write_passive_pictures(m, frames, pr, folder)
+            picture_error = None
+            try:
+                folder = _fresh_dir(out / trial_dir(job.sequence.name, job.trial, m, job.noise.key))
+                write_passive_pictures(m, frames, pr, folder)
+            except OSError as exc:
+                picture_error = f"{type(exc).__name__}: {exc}"
             extra = dict(pr.run.extra, count=len(shared.instances), robot=shared.spec.robot)
-            rows.append(_ok_row(job, m, dataclasses.replace(pr.run, extra=extra)))
+            row = _ok_row(job, m, dataclasses.replace(pr.run, extra=extra))
+            if picture_error is not None:
+                row["picture_error"] = picture_error
+            rows.append(row)
         except Exception as exc:  # noqa: BLE001
             rows.append(_error_row(job, m, exc, time.perf_counter() - t1))
     return rows
@@ -388,8 +465,36 @@ def _pool_execute(job: Job, out: str) -> list[dict[str, Any]]:
             marker.unlink()
 
 
-def _pool_init(threads: int) -> None:
-    """Pool worker start-up: share the cores between workers instead of oversubscribing."""
+def _die_with_parent(parent: int) -> None:
+    """End this worker when process ``parent`` ends, however it ends (even SIGKILL).
+
+    Linux delivers SIGKILL on the parent's death (``PR_SET_PDEATHSIG``); elsewhere, and
+    as a second line, a daemon thread polls the parent id. The parent's in-flight trials
+    have no result line, so the next run simply runs them again.
+    """
+    if sys.platform.startswith("linux"):
+        with contextlib.suppress(OSError, AttributeError):
+            import ctypes
+
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(1, signal.SIGKILL, 0, 0, 0)  # PR_SET_PDEATHSIG
+    if os.getppid() != parent:  # the parent died before the line above took effect
+        os._exit(1)
+
+    def watch() -> None:
+        while True:
+            time.sleep(1.0)
+            if os.getppid() != parent:
+                os._exit(1)
+
+    threading.Thread(target=watch, name="nudgeseg-parent-watch", daemon=True).start()
+
+
+def _pool_init(threads: int, parent: int | None = None) -> None:
+    """Pool worker start-up: end with the parent; share the cores between workers
+    instead of oversubscribing."""
+    if parent is not None:
+        _die_with_parent(parent)
     os.environ.setdefault("MUJOCO_GL", "egl")
     import cv2
 
@@ -414,11 +519,21 @@ def _ray_execute(job: Job) -> tuple[list[dict[str, Any]], dict[str, bytes]]:
 
 
 class ResultsFile:
-    """``results.jsonl``: append whole lines under a lock, read them back tolerantly."""
+    """``results.jsonl``: append whole lines under a lock, read them back strictly.
+
+    A line is accepted only whole: valid JSON, an object, the key fields of the right
+    types and a status of ``ok`` or ``error``; anything else is counted in
+    :attr:`skipped_lines` (its line numbers in :attr:`bad_lines`). A key is accepted
+    once: a later line may only replace a failure (a retry), and a later line for a key
+    that already succeeded is a duplicate, listed in :attr:`duplicates` and ignored
+    (it used to override the real trial).
+    """
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
-        self.skipped_lines = 0  # lines of the last read() that were not valid JSON objects
+        self.skipped_lines = 0  # lines of the last read() that were not whole result lines
+        self.bad_lines: list[int] = []  # their 1-based line numbers
+        self.duplicates: list[int] = []  # line numbers of ignored repeats of a finished key
 
     def append(self, rows: Sequence[dict[str, Any]]) -> None:
         """Append ``rows`` as JSON lines (NaN as null): one write, flushed and fsync-ed."""
@@ -448,34 +563,90 @@ class ResultsFile:
             fcntl.flock(fd, fcntl.LOCK_UN)
             os.close(fd)
 
+    @staticmethod
+    def _whole(obj: Any) -> bool:
+        if not isinstance(obj, dict):
+            return False
+        try:
+            row_key(obj)
+        except (ValueError, KeyError, TypeError):
+            return False
+        return (
+            all(isinstance(obj[f], str) for f in ("sequence", "method", "noise"))
+            and isinstance(obj["trial"], int)
+            and not isinstance(obj["trial"], bool)
+            and obj.get("status", "ok") in ("ok", "error")
+        )
+
     def read(self) -> list[dict[str, Any]]:
-        """Every complete line, in file order; invalid lines are counted and skipped."""
+        """Every whole line, in file order; other lines are counted and skipped."""
         self.skipped_lines = 0
+        self.bad_lines = []
+        self._numbers: list[int] = []
         if not self.path.is_file():
             return []
         rows: list[dict[str, Any]] = []
         with open(self.path, "rb") as f:
-            for raw in f:
+            for number, raw in enumerate(f, 1):
                 line = raw.strip()
                 if not line:
                     continue
                 try:
                     obj = json.loads(line)
-                    row_key(obj)
-                except (ValueError, KeyError, TypeError):
+                except ValueError:
+                    obj = None
+                if not self._whole(obj):
                     self.skipped_lines += 1
+                    self.bad_lines.append(number)
                     continue
                 rows.append(obj)
+                self._numbers.append(number)
         return rows
 
     def latest(self) -> dict[Key, dict[str, Any]]:
-        """The newest line of every key."""
-        return {row_key(r): r for r in self.read()}
+        """The accepted line of every key: the first success, else the newest failure."""
+        self.duplicates = []
+        out: dict[Key, dict[str, Any]] = {}
+        rows = self.read()
+        for r, number in zip(rows, self._numbers, strict=True):
+            k = row_key(r)
+            if k in out and out[k].get("status", "ok") == "ok":
+                self.duplicates.append(number)
+                continue
+            out[k] = r
+        return out
 
     def done_keys(self, *, retry_failed: bool = False) -> set[Key]:
-        """Keys a restart skips: all recorded ones, or only successes with ``retry_failed``."""
-        latest = self.latest()
-        return {k for k, r in latest.items() if not retry_failed or r.get("status") == "ok"}
+        """Keys a restart skips: successes, and failures that were a property of the
+        trial (not of the machine) unless ``retry_failed``."""
+        done = set()
+        for k, r in self.latest().items():
+            if r.get("status", "ok") == "ok":
+                done.add(k)
+            elif not retry_failed and _row_failure_class(r) == "trial":
+                done.add(k)
+        return done
+
+    def problems(self) -> list[str]:
+        """One line per problem of the last :meth:`latest`: unreadable lines, duplicates."""
+        out = []
+        if self.bad_lines:
+            shown = ", ".join(map(str, self.bad_lines[:5])) + (
+                ", ..." if len(self.bad_lines) > 5 else ""
+            )
+            out.append(
+                f"{self.path}: {len(self.bad_lines)} unreadable line(s) skipped (line {shown}); "
+                "their trials count as not run"
+            )
+        if self.duplicates:
+            shown = ", ".join(map(str, self.duplicates[:5])) + (
+                ", ..." if len(self.duplicates) > 5 else ""
+            )
+            out.append(
+                f"{self.path}: {len(self.duplicates)} repeated line(s) of an already finished "
+                f"trial ignored (line {shown}); the first result of a trial counts"
+            )
+        return out
 
 
 # ---------------------------------------------------------------------------- driver
@@ -492,6 +663,19 @@ class EvalSummary:
     written: int  # result lines written now
     failed: int  # of those, failures
     seconds: float  # wall-clock seconds of this call
+    failed_before: int = 0  # planned keys that failed in an earlier run and were not rerun
+    retried: int = 0  # planned keys that failed earlier (environment) and were rerun now
+    problems: tuple[str, ...] = ()  # unreadable or repeated lines of results.jsonl
+
+    @property
+    def failed_total(self) -> int:
+        """Planned keys whose accepted result is a failure after this call."""
+        return self.failed + self.failed_before
+
+    @property
+    def exit_status(self) -> int:
+        """0 if every planned key succeeded, 1 if any failed (the CLI's exit status)."""
+        return 1 if self.failed_total else 0
 
 
 @contextlib.contextmanager
@@ -509,7 +693,30 @@ def _run_lock(out: Path) -> Iterator[None]:
         os.close(fd)
 
 
-def _check_run_json(out: Path, settings: EvalSettings, argv: Sequence[str] | None) -> None:
+def _check_rows_settings(out: Path, rows: Iterable[dict[str, Any]], settings: EvalSettings) -> None:
+    """Refuse a folder whose result lines were written with other settings: the lines
+    carry a hash of their settings, so this holds even when ``run.json`` is gone."""
+    mine = settings_hash(settings)
+    rows = list(rows)
+    other = sorted({str(r["settings_hash"]) for r in rows if r.get("settings_hash")} - {mine})
+    if other:
+        raise ValueError(
+            f"{out / RESULTS_NAME} holds results of other settings (settings hash "
+            f"{', '.join(other[:3])}, these settings are {mine}); use another --out folder"
+        )
+    if rows and not (out / RUN_NAME).is_file() and not all(r.get("settings_hash") for r in rows):
+        raise ValueError(
+            f"{out / RUN_NAME} is missing and {out / RESULTS_NAME} has lines without a "
+            "settings hash, so their settings are unknown; restore run.json or use another "
+            "--out folder"
+        )
+
+
+def _check_run_json(
+    out: Path, settings: EvalSettings, argv: Sequence[str] | None, *, record: bool = True
+) -> None:
+    """Refuse ``out`` if its ``run.json`` holds other settings (naming them); with
+    ``record``, add this run's command line to it (or write it)."""
     path = out / RUN_NAME
     fp = io.to_jsonable(settings.fingerprint())
     entry = {"started_at": _now(), "argv": list(argv) if argv is not None else None}
@@ -520,6 +727,8 @@ def _check_run_json(out: Path, settings: EvalSettings, argv: Sequence[str] | Non
             raise ValueError(
                 f"{path} is not valid JSON ({exc}); move it away to start over"
             ) from exc
+        if not isinstance(old, dict) or not isinstance(old.get("settings"), dict):
+            raise ValueError(f"{path} holds no settings; move it away to start over")
         differ = sorted(
             k for k in set(fp) | set(old.get("settings", {})) if fp.get(k) != old["settings"].get(k)
         )
@@ -535,10 +744,15 @@ def _check_run_json(out: Path, settings: EvalSettings, argv: Sequence[str] | Non
             raise ValueError(
                 f"{out} holds results of other settings ({shown}); use another --out folder"
             )
+        if not record:
+            return
         old.setdefault("runs", []).append(entry)
+        old["settings_hash"] = settings_hash(settings)
         io.write_json(path, old)
-    else:
-        io.write_json(path, {"settings": fp, "runs": [entry]})
+    elif record:
+        io.write_json(
+            path, {"settings": fp, "settings_hash": settings_hash(settings), "runs": [entry]}
+        )
 
 
 def _expected_keys(
@@ -558,6 +772,35 @@ def _expected_keys(
 
 def _job_failed_rows(job: Job, exc: BaseException) -> list[dict[str, Any]]:
     return [_error_row(job, m, exc, 0.0) for m in job.methods]
+
+
+#: Bytes a result line's trial folder takes per image pixel (measured at 800x600: a
+#: nudgeseg trial's pictures are 3.7 MB, about 8 bytes a pixel).
+BYTES_PER_PIXEL_PER_ROW = 12
+_SLACK_BYTES = 64_000_000  # results.jsonl, run.json, the report
+
+
+def expected_bytes(rows: int, settings: EvalSettings) -> int:
+    """About how much disk ``rows`` result lines and their pictures need."""
+    cam = settings.world.camera
+    return rows * BYTES_PER_PIXEL_PER_ROW * cam.width * cam.height + _SLACK_BYTES
+
+
+@contextlib.contextmanager
+def _sigterm_as_interrupt() -> Iterator[None]:
+    """A SIGTERM ends the run like Ctrl-C does: workers are stopped, lines kept."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    previous = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def run_eval(
@@ -609,20 +852,37 @@ def run_eval(
     """
     t_start = time.perf_counter()
     settings = settings or EvalSettings()
-    if workers < 1:
-        raise ValueError(f"workers must be >= 1, got {workers}")
+    if not 1 <= workers <= MAX_WORKERS:
+        raise ValueError(f"workers must be in [1, {MAX_WORKERS}], got {workers}")
+    if isinstance(trials, int) and not 1 <= trials <= MAX_TRIALS:
+        raise ValueError(f"trials must be in [1, {MAX_TRIALS}], got {trials}")
     trial_list = list(range(trials)) if isinstance(trials, int) else [int(t) for t in trials]
-    # Check the request (names, folders, trials) before anything is created on disk.
+    # Check the request (names, folders, trials, settings) before anything is created.
+    settings.world.validate()
     plan_jobs(blocks, trials=trial_list, settings=settings)
-    out_dir = io.ensure_dir(out)
+    out_dir = Path(out)
+    io.check_output_dir(out_dir, what="the run folder")
     results = ResultsFile(out_dir / RESULTS_NAME)
+    if out_dir.is_dir():
+        _check_run_json(out_dir, settings, argv, record=False)
+        _check_rows_settings(out_dir, results.latest().values(), settings)
+    out_dir = io.ensure_dir(out_dir)
     with _run_lock(out_dir):
+        latest = results.latest()
+        problems = tuple(results.problems())
+        _check_rows_settings(out_dir, latest.values(), settings)
         done = results.done_keys(retry_failed=retry_failed)
         jobs = plan_jobs(blocks, trials=trial_list, settings=settings, done=done)
-        _check_run_json(out_dir, settings, argv)
         expected = _expected_keys(blocks, trial_list, settings)
-        skipped = len(expected & done)
         total = sum(len(j.methods) for j in jobs)
+        io.check_output_dir(
+            out_dir, need_bytes=expected_bytes(total, settings), what="the run folder"
+        )
+        _check_run_json(out_dir, settings, argv)
+        skipped = len(expected & done)
+        earlier_failed = {k for k in expected if latest.get(k, {}).get("status") == "error"}
+        failed_before = len(earlier_failed & done)
+        retried = len(earlier_failed - done)
         counts = {"written": 0, "failed": 0}
 
         from tqdm import tqdm
@@ -645,15 +905,8 @@ def run_eval(
             bar.set_postfix(failed=counts["failed"], refresh=False)
 
         try:
-            if not jobs:
-                pass
-            elif ray_address is not None:
-                _run_ray(jobs, out_dir, ray_address, workers, record)
-            elif workers == 1:
-                for job in jobs:
-                    record(execute_job(job, out_dir))
-            else:
-                _run_pool(jobs, out_dir, workers, record)
+            with _sigterm_as_interrupt():
+                _dispatch(jobs, out_dir, ray_address, workers, record)
         finally:
             bar.close()
     return EvalSummary(
@@ -664,7 +917,24 @@ def run_eval(
         written=counts["written"],
         failed=counts["failed"],
         seconds=time.perf_counter() - t_start,
+        failed_before=failed_before,
+        retried=retried,
+        problems=problems,
     )
+
+
+def _dispatch(
+    jobs: list[Job], out_dir: Path, ray_address: str | None, workers: int, record: Any
+) -> None:
+    if not jobs:
+        return
+    if ray_address is not None:
+        _run_ray(jobs, out_dir, ray_address, workers, record)
+    elif workers == 1:
+        for job in jobs:
+            record(execute_job(job, out_dir))
+    else:
+        _run_pool(jobs, out_dir, workers, record)
 
 
 def _run_pool(jobs: list[Job], out: Path, workers: int, record: Any) -> None:
@@ -678,12 +948,13 @@ def _run_pool(jobs: list[Job], out: Path, workers: int, record: Any) -> None:
         shutil.rmtree(inflight)  # markers left by a run that was killed
     while queue:
         broken: list[Job] = []
-        with ProcessPoolExecutor(
+        pool = ProcessPoolExecutor(
             max_workers=min(workers, len(queue)),
             mp_context=mp.get_context("spawn"),
             initializer=_pool_init,
-            initargs=(threads,),
-        ) as pool:
+            initargs=(threads, os.getpid()),
+        )
+        try:
             futures: dict[Future[list[dict[str, Any]]], Job] = {
                 pool.submit(_pool_execute, job, str(out)): job for job in queue
             }
@@ -698,6 +969,12 @@ def _run_pool(jobs: list[Job], out: Path, workers: int, record: Any) -> None:
                 except Exception as exc:  # noqa: BLE001 - e.g. a job that cannot be pickled
                     rows = _job_failed_rows(job, exc)
                 record(rows)
+        except BaseException:
+            # Ctrl-C, SIGTERM or an error here: stop the workers now instead of waiting
+            # for their trials (which have no line yet and are simply run next time).
+            _stop_pool(pool)
+            raise
+        pool.shutdown(wait=True)
         if not broken:
             break
         # Jobs whose marker is still there were running when a worker died.
@@ -708,13 +985,27 @@ def _run_pool(jobs: list[Job], out: Path, workers: int, record: Any) -> None:
             if j in running:
                 crashes[j.label] = crashes.get(j.label, 0) + 1
             if crashes.get(j.label, 0) > _WORKER_CRASH_RETRIES:
-                died = RuntimeError(
+                died = WorkerDied(
                     f"the worker process died while running this trial "
                     f"({crashes[j.label]} times); see the run's stderr"
                 )
                 record(_job_failed_rows(j, died))
             else:
                 queue.append(j)
+
+
+def _stop_pool(pool: ProcessPoolExecutor) -> None:
+    """Terminate a pool's workers and shut it down without waiting for running jobs."""
+    procs = list((getattr(pool, "_processes", None) or {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    for p in procs:
+        with contextlib.suppress(Exception):
+            p.terminate()
+    for p in procs:
+        with contextlib.suppress(Exception):
+            p.join(timeout=5)
+            if p.is_alive():
+                p.kill()
 
 
 def _run_ray(jobs: list[Job], out: Path, address: str, workers: int, record: Any) -> None:
