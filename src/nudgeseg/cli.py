@@ -50,9 +50,11 @@ def cmd_scene(args: argparse.Namespace) -> int:
     from nudgeseg.cli_config import world_config_from_args
     from nudgeseg.robot.sim_robot import SimRobot
     from nudgeseg.sim.gl import require_renderer
+    from nudgeseg.sim.objects import resolve_object_set
     from nudgeseg.sim.scene import make_world
 
     world_config = world_config_from_args(args)
+    resolve_object_set(args.objects, ycb_dir=args.ycb_dir)
     cam = world_config.camera
     io.check_output_dir(args.out, need_bytes=_SCENE_BYTES_PER_PIXEL * cam.width * cam.height)
     require_renderer()
@@ -128,8 +130,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     from nudgeseg.cli_config import configs_from_args
     from nudgeseg.eval.trial import TrialSpec, run_trial
     from nudgeseg.sim.gl import require_renderer
+    from nudgeseg.sim.objects import resolve_object_set
 
     world, method = configs_from_args(args)
+    resolve_object_set(args.objects, ycb_dir=args.ycb_dir)
     out = Path(args.out)
     stale = _check_run_out(
         out, overwrite=args.overwrite, pixels=world.camera.width * world.camera.height,

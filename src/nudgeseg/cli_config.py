@@ -56,9 +56,7 @@ def bounded_int(name: str, lo: int, hi: int) -> Callable[[str], int]:
                 f"must be an integer in [{lo}, {hi}], got {text!r}"
             ) from None
         if not lo <= value <= hi:
-            raise argparse.ArgumentTypeError(
-                f"must be an integer in [{lo}, {hi}], got {value}"
-            )
+            raise argparse.ArgumentTypeError(f"must be an integer in [{lo}, {hi}], got {value}")
         return value
 
     parse.__name__ = f"integer {name}"
@@ -76,14 +74,10 @@ def bounded_float(
         try:
             value = float(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(
-                f"must be a number in {span}, got {text!r}"
-            ) from None
+            raise argparse.ArgumentTypeError(f"must be a number in {span}, got {text!r}") from None
         low_ok = value > lo if lo_open else value >= lo
         if not math.isfinite(value) or not low_ok or value > hi:
-            raise argparse.ArgumentTypeError(
-                f"must be a finite number in {span}, got {text!r}"
-            )
+            raise argparse.ArgumentTypeError(f"must be a finite number in {span}, got {text!r}")
         return value
 
     parse.__name__ = f"number {name}"

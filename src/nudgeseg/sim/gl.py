@@ -60,6 +60,8 @@ def set_aside_unknown_value() -> str | None:
     global _set_aside
     value = os.environ.get("MUJOCO_GL")
     if value is None or value.lower().strip() in known_values():
+        if value != "disable":  # not the value this function put there itself
+            _set_aside = None
         return None
     _set_aside = value
     os.environ["MUJOCO_GL"] = "disable"

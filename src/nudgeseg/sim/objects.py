@@ -162,6 +162,28 @@ def _load_texture_cached(path: str, mtime: float, max_size: int) -> NDArray[np.u
     return arr
 
 
+def check_texture_header(path: Path) -> None:
+    """Refuse a texture file whose header claims more than :data:`MAX_TEXTURE_SIDE`
+    texels a side, reading the header only (no pixels are decoded)."""
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(path) as src:
+            size = src.size
+    except Image.DecompressionBombError as exc:
+        raise ObjectFolderError(
+            f"{path}: texture is too large to decode safely ({exc}); at most "
+            f"{MAX_TEXTURE_SIDE} texels a side"
+        ) from exc
+    except (OSError, UnidentifiedImageError, ValueError) as exc:
+        raise ObjectFolderError(f"{path}: texture will not load ({exc})") from exc
+    if max(size) > MAX_TEXTURE_SIDE:
+        raise ObjectFolderError(
+            f"{path}: texture is {size[0]}x{size[1]} texels; at most {MAX_TEXTURE_SIDE} a "
+            "side (YCB scans are 4096)"
+        )
+
+
 def load_texture(path: Path, *, max_size: int = 1024) -> NDArray[np.uint8]:
     """Read a texture image as ``(h, w, 3)`` uint8 RGB, downsampled to ``max_size`` texels.
 
@@ -232,6 +254,8 @@ def scan_object_folder(path: str | Path) -> list[FolderObject]:
         else:
             images = sorted(p for p in sub.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
             texture_file = images[0] if len(images) == 1 else None
+        if texture_file is not None:
+            check_texture_header(texture_file)
         scale = meta.get("scale", 1.0)
         if (
             isinstance(scale, bool)
