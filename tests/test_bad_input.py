@@ -374,8 +374,6 @@ def _cli(*argv: str, gl: str, cwd: Path) -> subprocess.CompletedProcess[str]:
 
 
 def test_a_bad_mujoco_gl_breaks_only_the_commands_that_render(world: Path) -> None:
-    shown = _cli("--help", gl="bogus", cwd=world)
-    assert shown.returncode == 0 and "nudgeseg" in shown.stdout, shown.stderr
     row = {"sequence": "rocks", "trial": 0, "method": "nudgeseg", "noise": "none", "iou": 0.5}
     ResultsFile(world / "eval_run" / RESULTS_NAME).append([row | {"status": "ok"}])
     report = _cli("report", "eval_run", gl="bogus", cwd=world)
@@ -385,6 +383,8 @@ def test_a_bad_mujoco_gl_breaks_only_the_commands_that_render(world: Path) -> No
 
 @pytest.mark.slow
 def test_a_bad_mujoco_gl_is_named_by_the_commands_that_render(world: Path) -> None:
+    shown = _cli("--help", gl="bogus", cwd=world)
+    assert shown.returncode == 0 and "nudgeseg" in shown.stdout, shown.stderr
     before = _snapshot(world)
     done = _cli("run", "--out", "r", *SMALL, gl="bogus", cwd=world)
     assert done.returncode == 2

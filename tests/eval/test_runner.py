@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import fcntl
 import json
@@ -403,3 +404,169 @@ def test_ray_path_with_a_local_instance(tmp_path: Path) -> None:
         assert r["pid"] != os.getpid()  # ran in a Ray worker
         for name in ("first.png", "final.png", "run.gif"):
             assert (tmp_path / r["trial_dir"] / name).is_file()
+
+
+# ------------------------------------------------------- exit status, retries, faults
+
+
+def _raise(exc: BaseException) -> Any:
+    def configure(spec: Any) -> Any:
+        raise exc
+
+    return configure
+
+
+def _small_eval(out: Path, *extra: str) -> list[str]:
+    return [
+        "eval", "--sequence", "rocks", "--trials", "1", "--methods", "nudgeseg",
+        "--width", "160", "--height", "120", "--max-nudges", "2", "--no-progress",
+        "--no-report", "--out", str(out), *extra,
+    ]  # fmt: skip
+
+
+def test_eval_exits_1_when_trials_fail_and_says_so_on_every_rerun(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    nudgeseg = METHODS["nudgeseg"]
+    monkeypatch.setitem(
+        methods_module.METHODS,
+        "nudgeseg",
+        dataclasses.replace(nudgeseg, configure=_raise(ValueError("method refuses this scene"))),
+    )
+    out = tmp_path / "run"
+    assert main(_small_eval(out)) == 1
+    cap = capsys.readouterr()
+    assert "1 run now (1 failed)" in cap.out
+    assert f'1 of 1 trials failed; their errors are the lines with "status": "error" in {out}' in (
+        cap.err
+    )
+    (row,) = ResultsFile(out / RESULTS_NAME).read()
+    assert row["failure"] == "trial"
+    # A failure of the trial is not rerun by default, but it is not forgotten either.
+    assert main(_small_eval(out)) == 1
+    cap = capsys.readouterr()
+    assert "1 already done, 0 run now" in cap.out
+    assert "1 planned trials failed in an earlier run and were not run again" in cap.err
+    assert len(ResultsFile(out / RESULTS_NAME).read()) == 1
+
+
+def test_environment_failures_are_rerun_by_default(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    nudgeseg = METHODS["nudgeseg"]
+    full = OSError(28, "No space left on device")
+    monkeypatch.setitem(
+        methods_module.METHODS, "nudgeseg", dataclasses.replace(nudgeseg, configure=_raise(full))
+    )
+    out = tmp_path / "run"
+    assert main(_small_eval(out)) == 1
+    (row,) = ResultsFile(out / RESULTS_NAME).read()
+    assert row["failure"] == "environment" and "No space left" in row["error"]
+    # The cause is fixed: the rerun runs the trial again without --retry-failed.
+    monkeypatch.setitem(methods_module.METHODS, "nudgeseg", nudgeseg)
+    capsys.readouterr()
+    assert main(_small_eval(out)) == 0
+    assert (
+        "1 run now (0 failed, 1 of them failed before and were retried)" in capsys.readouterr().out
+    )
+    rf = ResultsFile(out / RESULTS_NAME)
+    assert [r["status"] for r in rf.read()] == ["error", "ok"]
+    assert rf.latest()[("rocks", 0, "nudgeseg", "none")]["status"] == "ok"
+
+
+def test_a_full_disk_costs_the_pictures_never_the_result(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from nudgeseg import io as nio
+
+    real = nio.atomic_write_bytes
+
+    def full_for_pictures(path: Any, data: bytes) -> None:
+        if str(path).endswith(".png"):
+            # What a full disk does: part of the data lands, then the write fails.
+            with open(Path(path).parent / ".partial.tmp", "wb") as f:
+                f.write(data[: len(data) // 2])
+            os.unlink(Path(path).parent / ".partial.tmp")
+            raise OSError(28, "No space left on device")
+        real(path, data)
+
+    monkeypatch.setattr(nio, "atomic_write_bytes", full_for_pictures)
+    block = [Block(("rocks",), ("nudgeseg", "passive-fh"))]
+    summary = run_eval(tmp_path, block, trials=1, settings=SMALL, progress=False)
+    assert summary.failed == 0 and summary.written == 2
+    rows = ResultsFile(tmp_path / RESULTS_NAME).read()
+    assert {r["status"] for r in rows} == {"ok"}
+    assert all("No space left" in r["picture_error"] for r in rows)
+    assert not list(tmp_path.rglob("*.png")) and not list(tmp_path.rglob("*.tmp"))
+    # The scores are those of a run with pictures.
+    monkeypatch.setattr(nio, "atomic_write_bytes", real)
+    again = tmp_path / "again"
+    run_eval(again, block, trials=1, settings=SMALL, progress=False)
+    clean = ResultsFile(again / RESULTS_NAME).read()
+    assert [r["iou"] for r in clean] == [r["iou"] for r in rows]
+    assert not any("picture_error" in r for r in clean)
+
+
+def _children(pid: int) -> list[int]:
+    kids = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            kids.append(int(stat.parent.name))
+    return kids
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not Path("/proc").is_dir(), reason="needs /proc to find the workers")
+def test_killing_a_two_worker_eval_ends_its_workers_and_a_rerun_finishes(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    cmd = _eval_cmd(out)
+    cmd[cmd.index("--workers") + 1] = "2"
+    env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
+    proc = subprocess.Popen(
+        cmd, env=env, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )  # fmt: skip
+    deadline = time.monotonic() + 120
+    workers: list[int] = []
+    try:
+        while len(workers) < 2:
+            assert proc.poll() is None, "the run ended before it could be killed"
+            assert time.monotonic() < deadline, "no two workers within 120 s"
+            workers = [p for p in _children(proc.pid) if "spawn_main" in _cmdline(p)]
+            time.sleep(0.1)
+        time.sleep(1.0)  # let them start their trials
+        os.kill(proc.pid, signal.SIGKILL)  # the parent only, not its process group
+        proc.wait()
+        gone = time.monotonic() + 10
+        while any(_alive(p) for p in workers) and time.monotonic() < gone:
+            time.sleep(0.1)
+        assert not any(_alive(p) for p in workers), "workers outlived their parent"
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)
+    before = _lines(results := out / RESULTS_NAME)
+    done = subprocess.run(cmd, env=env, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    after = _lines(results)
+    assert after[: len(before)] == before
+    keys = Counter(row_key(json.loads(line)) for line in after)
+    assert len(keys) == 6 and set(keys.values()) == {1}
+
+
+def _cmdline(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
+    except OSError:
+        return ""

@@ -262,11 +262,17 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run ``eval`` or ``report`` without the rest of the ``nudgeseg`` command line."""
+    from nudgeseg.cli import EXIT_BAD_INPUT, run_command
+    from nudgeseg.sim.gl import set_aside_unknown_value
+
+    set_aside_unknown_value()
     parser = argparse.ArgumentParser(prog="nudgeseg", description=__doc__.splitlines()[0])
     add_parsers(parser.add_subparsers(dest="command", required=True))
-    from nudgeseg.cli import run_command
-
-    return run_command(parser.parse_args(argv))
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:
+        return exc.code if isinstance(exc.code, int) else EXIT_BAD_INPUT
+    return run_command(args)
 
 
 if __name__ == "__main__":
