@@ -4,8 +4,12 @@ Layout of a run folder ``DIR``
 ------------------------------
 - ``results.jsonl``: one JSON object per line per (sequence, trial, method, noise)
   (:data:`KEY_FIELDS`), appended when the trial ends (under an ``flock``, flushed and
-  ``fsync``-ed). A failed trial is a line too, with ``status: "error"``, its error and a
-  traceback summary; the run goes on.
+  ``fsync``-ed). A failed trial is a line too, with ``status: "error"``, its error, its
+  ``failure`` class (``environment``: an OSError, MemoryError or dead worker; ``trial``:
+  anything else) and a traceback summary; the run goes on. Every line carries
+  ``settings_hash`` (:func:`settings_hash`), so lines of other settings are refused even
+  without ``run.json``. A picture that cannot be written (a full disk) costs the picture,
+  not the line: the line has ``picture_error``.
 - ``run.json``: the settings that change results (image size, robot, budget, configs) and
   the command lines that wrote to ``DIR``. A restart with other settings is refused, so
   one folder never mixes incomparable numbers.
@@ -17,11 +21,15 @@ Layout of a run folder ``DIR``
 
 Resume
 ------
-A restarted run reads ``results.jsonl`` and skips every key already there, failed ones
-included (``retry_failed`` runs those again; the report keeps the newest line of a key).
-Lines are written whole with one ``write`` under the lock, so a killed run leaves at most
-an incomplete last line, which is ignored. Only one run may write to ``DIR`` at a time
-(``DIR/.eval.lock``).
+A restarted run reads ``results.jsonl`` and skips every key that succeeded and every key
+whose failure was a property of the trial; keys that failed for the machine's sake are
+run again (``retry_failed`` runs every failed key again). A key's accepted line is its
+first success, else its newest failure; a later line for a key that succeeded is a
+duplicate, reported and ignored. Lines are written whole with one ``write`` under the
+lock, so a killed run leaves at most an incomplete last line, which is reported and
+ignored, and the trials that were running have no line and are simply run again. Only
+one run may write to ``DIR`` at a time (``DIR/.eval.lock``). :attr:`EvalSummary.exit_status`
+is 1 while any planned key's accepted line is a failure.
 
 Jobs
 ----
@@ -37,9 +45,11 @@ Parallelism
 ``spawn`` start method: MuJoCo's EGL contexts must never be inherited by a fork, and each
 worker builds its own. A worker that dies (a crash in native code) breaks the pool; the
 pool is rebuilt and the jobs that were running are retried once, then recorded as
-failures. ``ray_address`` sends jobs to a Ray cluster as ``ray.remote`` tasks: a worker
-machine writes the trial's pictures in a temporary folder and returns them, and this
-process writes them and the result lines. Every Ray node needs ``nudgeseg`` installed
+failures. Workers end with their parent, however it ends (``PR_SET_PDEATHSIG`` and a
+watch on the parent id); Ctrl-C or SIGTERM of the parent terminates them at once.
+``ray_address`` sends jobs to a Ray cluster as ``ray.remote`` tasks: a worker machine
+writes the trial's pictures in a temporary folder and returns them, and this process
+writes them and the result lines. Every Ray node needs ``nudgeseg`` installed
 (same version) and the YCB folder at the same path.
 """
 
@@ -95,18 +105,24 @@ from nudgeseg.eval.sequences import (
 from nudgeseg.eval.trial import run_trial
 
 __all__ = [
+    "ENVIRONMENT_ERRORS",
     "KEY_FIELDS",
+    "MAX_WORKERS",
     "RESULTS_NAME",
     "Block",
     "EvalSummary",
     "Job",
     "ResultsFile",
     "NOT_IN_TABLES",
+    "WorkerDied",
     "all_tables_blocks",
     "execute_job",
+    "expected_bytes",
+    "failure_class",
     "plan_jobs",
     "row_key",
     "run_eval",
+    "settings_hash",
 ]
 
 RESULTS_NAME = "results.jsonl"
