@@ -86,6 +86,7 @@ def _step(index: int, *, contact: bool, n_clusters: int) -> StepRecord:
         kappa=float("nan"),
         reason="test",
         contact=contact,
+        pushed_m=0.005 if contact else 0.0,
         n_clusters=n_clusters,
         n_segments=1,
         convergence=float("nan"),
