@@ -159,6 +159,11 @@ def cmd_run(args: argparse.Namespace) -> int:
         flush=True,
     )
     outcome = run_trial(spec, out=out, progress=True)
+    if outcome.write_error is not None:
+        raise OSError(
+            f"the trial ran but its files in {args.out} could not all be written: "
+            f"{outcome.write_error}"
+        )
     s = outcome.scores
     print(
         f"done in {outcome.seconds:.1f} s: {outcome.result.n_nudges} nudges, "

@@ -96,6 +96,16 @@ def save_npy(path: str | Path, array: NDArray[np.generic]) -> None:
     atomic_write_bytes(path, buf.getvalue())
 
 
+def write_gif(path: str | Path, frames: NDArray[np.uint8], *, duration_ms: int = 700) -> None:
+    """Write an animation (N, H, W, 3) uint8 as a looping GIF, atomically."""
+    import imageio.v3 as iio
+
+    data = iio.imwrite(
+        "<bytes>", np.asarray(frames), extension=".gif", duration=duration_ms, loop=0
+    )
+    atomic_write_bytes(path, data)
+
+
 def write_png(path: str | Path, image: NDArray[np.generic]) -> None:
     """Write grey uint8, RGB uint8 or 16-bit label images as PNG (atomically)."""
     img = np.asarray(image)

@@ -467,7 +467,6 @@ def write_passive_pictures(
     name: str, frames: InteractionFrames, passive: PassiveRun, out: Path
 ) -> None:
     """Pictures of a passive trial: first frame, best-frame masks beside ground truth, a GIF."""
-    import imageio.v3 as iio
 
     out = io.ensure_dir(out)
     best = int(passive.run.extra["best_index"])
@@ -481,4 +480,4 @@ def write_passive_pictures(
         viz.overlay(img, lab, text=f"{name} after {n} nudges")[::2, ::2]
         for img, lab, n in zip(frames.images, passive.labels, frames.nudges_before, strict=True)
     ]
-    iio.imwrite(out / "run.gif", np.stack(shown), duration=700, loop=0)
+    io.write_gif(out / "run.gif", np.stack(shown))

@@ -384,16 +384,17 @@ def _active_with_pictures(spec: Any, folder: Path) -> tuple[Any, str | None]:
     """Run an active trial that writes its pictures into ``folder``; the outcome and,
     if a picture could not be written, that error.
 
-    ``run_trial`` writes its pictures after the scores are known but raises on a failed
-    write and so loses them; the trial is then run again (it is deterministic) without
-    pictures, so a full disk costs the pictures, never the result. (A ``run_trial`` that
-    returned its outcome beside a write error would save the second run.)
+    ``run_trial`` writes its pictures after the scores are known and hands a failed
+    write back as ``outcome.write_error``, so a full disk costs the pictures, never the
+    result.
     """
     try:
         folder = _fresh_dir(folder)
-        outcome = run_trial(spec, out=folder, step_pictures=False)
     except OSError as exc:
         return run_trial(spec), f"{type(exc).__name__}: {exc}"
+    outcome = run_trial(spec, out=folder, step_pictures=False)
+    if outcome.write_error is not None:
+        return outcome, outcome.write_error
     try:
         write_active_pictures(outcome, folder)
     except OSError as exc:

@@ -125,6 +125,7 @@ class TrialOutcome:
     glued: list[bool]
     oracle: SimOracle  # ground truth of every frame the trial took (evaluation only)
     initial_frame: Frame | None = None  # the view before the first nudge (after the camera move)
+    write_error: str | None = None  # why the trial's files could not all be written, if so
     anatomy: TrialAnatomy | None = None  # why each object ended as it did (eval.anatomy)
 
     def summary(self) -> dict[str, Any]:
@@ -345,7 +346,11 @@ def run_trial(
             result, robot.oracle, outcome.initial_frame, names=outcome.instances
         )
         if out is not None:
-            write_trial(outcome, rec, Path(out), step_pictures=step_pictures)
+            try:
+                write_trial(outcome, rec, Path(out), step_pictures=step_pictures)
+            except OSError as exc:
+                # A full or read-only disk costs the files, never the finished result.
+                outcome.write_error = f"{type(exc).__name__}: {exc}"
         return outcome
     finally:
         world.close()
@@ -365,7 +370,6 @@ def write_trial(
 ) -> None:
     """Write labels, ground truth, result/steps JSON and the pictures of a trial
     (``step_NN.png`` only with ``step_pictures``)."""
-    import imageio.v3 as iio
 
     out = io.ensure_dir(out)
     res = outcome.result
@@ -417,4 +421,4 @@ def write_trial(
     io.write_png(out / "final.png", np.concatenate([final, truth], 1))
     frames_gif.append(final)
     small = [f[::2, ::2] for f in frames_gif]
-    iio.imwrite(out / "run.gif", np.stack(small), duration=700, loop=0)
+    io.write_gif(out / "run.gif", np.stack(small))
