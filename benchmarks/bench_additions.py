@@ -71,6 +71,8 @@ def _table(iou: dict[tuple[str, int, str], float], sequences: list[str], markdow
         if m in ("nudgeseg", "paper"):
             base[(s, m)].append(v)
     for m in ("nudgeseg", "paper"):
+        if not any(k[1] == m for k in base):
+            continue
         cells = [f"({m} IoU)", ""]
         for seq in sequences:
             vals = base.get((seq, m), [])
