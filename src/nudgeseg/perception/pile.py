@@ -233,6 +233,20 @@ def _push_direction(
     return np.asarray(np.linalg.eigh(cov)[1][:, -1], np.float64)
 
 
+def _blob_mean_rho(
+    rho: NDArray[np.float32],
+    comp: NDArray[np.int32],
+    stats: NDArray[np.int32],
+    keep: NDArray[np.intp],
+) -> NDArray[np.float64]:
+    """E(rho(O_k)) of every kept blob, each over its bounding box only, (K,)."""
+    mean_rho = np.empty(keep.size)
+    for k, component in enumerate(keep):
+        roi, sel = _blob_roi(comp, stats, int(component))
+        mean_rho[k] = float(rho[roi][sel].mean())
+    return mean_rho
+
+
 def _first_nudge(
     roi: tuple[slice, slice],
     chosen: NDArray[np.bool_],
@@ -312,11 +326,7 @@ def find_pile(
     remap[keep] = np.arange(1, keep.size + 1, dtype=np.uint16)
     blobs = np.take(remap, comp)
 
-    # E(rho(O_k)) per blob, each over its bounding box only.
-    mean_rho = np.empty(keep.size)
-    for k, component in enumerate(keep):
-        roi, sel = _blob_roi(comp, stats, int(component))
-        mean_rho[k] = float(rho[roi][sel].mean())
+    mean_rho = _blob_mean_rho(rho, comp, stats, keep)
     kappa = int(np.argmax(mean_rho)) + 1
 
     hull_polygon = _hull_of_mask((blobs > 0).view(np.uint8))
