@@ -19,6 +19,14 @@ Two things the paper leaves open are fixed here and documented where they are de
   the push, so that the push moves the segment along the chosen direction: we walk from
   the centroid along ``-v`` to the segment's farthest pixel on that ray and step
   ``boundary_offset_px`` further out.
+- A hypothesis without a segment to nudge (the last push moved nothing the clustering
+  saw): the policy pushes into the pile again from a random vertex of its hull
+  (:func:`retry_from_pile`).
+
+The loop takes any :class:`Policy` (``choose(PolicyView, rng) -> NudgeDecision``); the
+registered ones (:data:`POLICIES`) are ``eigen``, the paper's, and ``random``, the
+ablation, both built from a :class:`PolicyConfig` by :func:`make_policy`.
+:func:`choose_nudge` is the same rule as a plain function.
 """
 
 from __future__ import annotations
