@@ -25,10 +25,12 @@ from __future__ import annotations
 
 import json
 import struct
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from functools import lru_cache
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -130,8 +132,11 @@ def read_mesh_vertices(path: Path) -> NDArray[np.float64]:
     return verts
 
 
-@lru_cache(maxsize=64)
-def _load_texture_cached(path: str, mtime: float, max_size: int) -> NDArray[np.uint8]:
+@contextmanager
+def _open_texture(path: str | Path) -> Iterator[Any]:
+    """The texture at ``path`` opened with PIL (header read, no pixels decoded), its size
+    checked against :data:`MAX_TEXTURE_SIDE`; every way it can fail is one
+    :class:`ObjectFolderError` naming the file."""
     from PIL import Image, UnidentifiedImageError
 
     try:
@@ -141,14 +146,7 @@ def _load_texture_cached(path: str, mtime: float, max_size: int) -> NDArray[np.u
                     f"{path}: texture is {src.size[0]}x{src.size[1]} texels; at most "
                     f"{MAX_TEXTURE_SIDE} a side (YCB scans are 4096)"
                 )
-            im = src.convert("RGB")
-            if max(im.size) > max_size:
-                f = max_size / max(im.size)
-                im = im.resize(
-                    (max(1, round(im.size[0] * f)), max(1, round(im.size[1] * f))),
-                    Image.Resampling.BOX,
-                )
-            arr = np.asarray(im, dtype=np.uint8).copy()
+            yield src
     except ObjectFolderError:
         raise
     except Image.DecompressionBombError as exc:
@@ -158,6 +156,21 @@ def _load_texture_cached(path: str, mtime: float, max_size: int) -> NDArray[np.u
         ) from exc
     except (OSError, UnidentifiedImageError, ValueError) as exc:
         raise ObjectFolderError(f"{path}: texture will not load ({exc})") from exc
+
+
+@lru_cache(maxsize=64)
+def _load_texture_cached(path: str, mtime: float, max_size: int) -> NDArray[np.uint8]:
+    from PIL import Image
+
+    with _open_texture(path) as src:
+        im = src.convert("RGB")
+        if max(im.size) > max_size:
+            f = max_size / max(im.size)
+            im = im.resize(
+                (max(1, round(im.size[0] * f)), max(1, round(im.size[1] * f))),
+                Image.Resampling.BOX,
+            )
+        arr = np.asarray(im, dtype=np.uint8).copy()
     arr.setflags(write=False)
     return arr
 
@@ -165,23 +178,8 @@ def _load_texture_cached(path: str, mtime: float, max_size: int) -> NDArray[np.u
 def check_texture_header(path: Path) -> None:
     """Refuse a texture file whose header claims more than :data:`MAX_TEXTURE_SIDE`
     texels a side, reading the header only (no pixels are decoded)."""
-    from PIL import Image, UnidentifiedImageError
-
-    try:
-        with Image.open(path) as src:
-            size = src.size
-    except Image.DecompressionBombError as exc:
-        raise ObjectFolderError(
-            f"{path}: texture is too large to decode safely ({exc}); at most "
-            f"{MAX_TEXTURE_SIDE} texels a side"
-        ) from exc
-    except (OSError, UnidentifiedImageError, ValueError) as exc:
-        raise ObjectFolderError(f"{path}: texture will not load ({exc})") from exc
-    if max(size) > MAX_TEXTURE_SIDE:
-        raise ObjectFolderError(
-            f"{path}: texture is {size[0]}x{size[1]} texels; at most {MAX_TEXTURE_SIDE} a "
-            "side (YCB scans are 4096)"
-        )
+    with _open_texture(path):
+        pass
 
 
 def load_texture(path: Path, *, max_size: int = 1024) -> NDArray[np.uint8]:
