@@ -139,6 +139,10 @@ def cmd_run(args: argparse.Namespace) -> int:
         out, overwrite=args.overwrite, pixels=world.camera.width * world.camera.height,
         nudges=method.max_nudges,
     )  # fmt: skip
+    record = getattr(args, "record", None)
+    if record is not None:
+        _check_record_dir(Path(record), out=out, pixels=world.camera.width * world.camera.height,
+                          nudges=method.max_nudges)  # fmt: skip
     require_renderer()
     for path in stale:
         path.unlink()
@@ -158,7 +162,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         f"-> {args.out}",
         flush=True,
     )
-    outcome = run_trial(spec, out=out, progress=True)
+    outcome = run_trial(spec, out=out, progress=True, record=record)
     if outcome.write_error is not None:
         raise OSError(
             f"the trial ran but its files in {args.out} could not all be written: "
@@ -170,6 +174,72 @@ def cmd_run(args: argparse.Namespace) -> int:
         f"{s.segments} segments for {s.objects} objects; IoU {s.iou:.3f}, DR50 {s.dr50:.2f}, "
         f"DR75 {s.dr75:.2f}, IoU_s {s.iou_s:.3f} ({outcome.result.termination})"
     )
+    print(f"pictures: {args.out}/final.png, {args.out}/run.gif, {args.out}/step_*.png")
+    if record is not None:
+        print(f"recording: {record} (replay it with: nudgeseg segment {record} --out DIR)")
+    return 0
+
+
+def _check_record_dir(record: Path, *, out: Path, pixels: int, nudges: int) -> None:
+    """Check ``--record`` before any work: a new or empty folder, writable, with room
+    for every frame and its labels, and not ``--out``. Raises ValueError."""
+    from nudgeseg import io
+
+    if record.resolve() == out.resolve():
+        raise ValueError(f"--record {record} is --out; give the recording its own folder")
+    # Each frame: a grey PNG and a 16-bit label PNG (under 3 bytes a pixel together).
+    io.check_output_dir(record, need_bytes=3 * pixels * (nudges + 2), what="--record")
+    if record.is_dir() and any(record.iterdir()):
+        raise ValueError(f"--record {record} is not empty; a recording needs a new folder")
+
+
+def cmd_segment(args: argparse.Namespace) -> int:
+    """Run NudgeSeg on a recording (replayed) and write its outputs."""
+    import dataclasses
+
+    from nudgeseg import io
+    from nudgeseg.cli_config import method_config_from_args
+    from nudgeseg.eval.segment import segment_recording
+    from nudgeseg.robot.recording import load_recording
+
+    recording = load_recording(args.recording)
+    method = method_config_from_args(args)
+    if args.max_nudges is None:
+        # The recorded run's budget where known, else what was recorded: a replay
+        # cannot nudge past its last recorded nudge.
+        budget = recording.source.get("max_nudges")
+        if not isinstance(budget, int) or budget < 1:
+            budget = max(len(recording.nudges), 1)
+        method = dataclasses.replace(method, max_nudges=budget)
+    seed = args.seed
+    if seed is None:
+        recorded_seed = recording.source.get("seed")
+        seed = recorded_seed if isinstance(recorded_seed, int) else 0
+    out = Path(args.out)
+    k = recording.intrinsics
+    stale = _check_run_out(
+        out, overwrite=args.overwrite, pixels=k.width * k.height, nudges=len(recording.nudges)
+    )
+    for path in stale:
+        path.unlink()
+    io.ensure_dir(out)
+    print(
+        f"nudgeseg segment: {args.recording} ({len(recording.frames)} frames, "
+        f"{len(recording.nudges)} nudges), flow {args.flow}, seed {seed} -> {args.out}",
+        flush=True,
+    )
+    o = segment_recording(recording, flow=args.flow, config=method, seed=seed, out=out)
+    same = "the recorded nudges" if o.same_decisions else "nudges other than the recorded ones"
+    print(
+        f"done in {o.seconds:.1f} s: {o.result.n_nudges} nudges ({same}), "
+        f"{o.summary()['segments']} segments ({o.result.termination})"
+    )
+    if o.scores is not None:
+        s = o.scores
+        print(
+            f"against the recorded labels: {s.objects} objects; IoU {s.iou:.3f}, "
+            f"DR50 {s.dr50:.2f}, DR75 {s.dr75:.2f}, IoU_s {s.iou_s:.3f}"
+        )
     print(f"pictures: {args.out}/final.png, {args.out}/run.gif, {args.out}/step_*.png")
     return 0
 
@@ -262,10 +332,43 @@ def build_parser() -> argparse.ArgumentParser:
                 action="store_true",
                 help="replace an earlier run's files in --out (nothing else there is touched)",
             )
+            p.add_argument(
+                "--record",
+                metavar="DIR",
+                default=None,
+                help="also write a recording of every frame and nudge into DIR (new or "
+                "empty), which 'nudgeseg segment DIR' replays",
+            )
         else:
             # The demo's own folder: a second demo replaces the first one's files.
             p.set_defaults(out="nudgeseg-demo", seed=3, overwrite=True)
         p.set_defaults(func=cmd_run)
+
+    from nudgeseg.cli_config import MAX_SEED, bounded_int
+    from nudgeseg.eval.segment import SEGMENT_FLOWS
+
+    p = sub.add_parser(
+        "segment", help="run NudgeSeg on a recording (nudgeseg run --record) by replaying it"
+    )
+    p.add_argument("recording", help="recording folder (format nudgeseg-recording, version 1)")
+    p.add_argument("--out", required=True, help="output folder (new or empty)")
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace an earlier run's files in --out (nothing else there is touched)",
+    )
+    p.add_argument("--flow", default="dis", choices=SEGMENT_FLOWS, help="flow backend: dis or pwc")
+    p.add_argument(
+        "--seed",
+        type=bounded_int("--seed", 0, MAX_SEED),
+        default=None,
+        help="seed of the method's random choices (default: the recorded run's, else 0)",
+    )
+    add_method_args(
+        p, budget_help="nudge budget (default: the recorded run's, else the nudges recorded)",
+        variants=True,
+    )  # fmt: skip
+    p.set_defaults(func=cmd_segment)
 
     from nudgeseg.eval.cli_eval import add_parsers as add_eval_parsers
 

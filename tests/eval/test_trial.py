@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from nudgeseg.eval.trial import _pile_iou, _Recorder, active_pile_truth, trial_anatomy
+from nudgeseg.eval.trial import PictureRecorder, _pile_iou, active_pile_truth, trial_anatomy
 from nudgeseg.geometry import CameraIntrinsics
 from nudgeseg.perception.flow import FlowResult
 from nudgeseg.perception.loop import NudgeSegResult, StepRecord, StepTimings
@@ -46,7 +46,7 @@ def test_pile_is_scored_in_the_frame_it_lives_in() -> None:
     gt1 = np.roll(gt0, -20, axis=1)
     truth = {0: gt0, 1: gt1}
     pile = _pile(gt1 > 0)
-    rec = _Recorder()
+    rec = PictureRecorder()
     flow = FlowResult(np.zeros((H, W, 2), np.float32), np.zeros((H, W), np.float32))
     rec.on_active(_frame(0), _frame(1), flow, pile)
     gt = active_pile_truth(rec, truth.__getitem__, default=gt0)
@@ -54,7 +54,7 @@ def test_pile_is_scored_in_the_frame_it_lives_in() -> None:
     # Frame 0's ground truth (the old choice) would give 10 / 50 = 0.2.
     assert _pile_iou(pile, gt0) == 0.2
     # Without a pile the default comes back and the pile IoU is 0.
-    assert active_pile_truth(_Recorder(), truth.__getitem__, default=gt0) is gt0
+    assert active_pile_truth(PictureRecorder(), truth.__getitem__, default=gt0) is gt0
     assert _pile_iou(None, gt0) == 0.0
 
 

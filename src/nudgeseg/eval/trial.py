@@ -43,7 +43,8 @@ from nudgeseg.perception.loop import (
 )
 from nudgeseg.perception.noise import perturb_flow
 from nudgeseg.perception.pile import PileEstimate
-from nudgeseg.robot.interface import Frame
+from nudgeseg.robot.interface import Frame, Robot
+from nudgeseg.robot.recording import RecordingRobot
 from nudgeseg.robot.sim_robot import SimOracle, SimRobot
 from nudgeseg.sim.scene import make_world
 from nudgeseg.sim.world import WorldConfig
@@ -167,7 +168,7 @@ def _pile_iou(pile: PileEstimate | None, gt: NDArray[np.uint16]) -> float:
 
 
 def active_pile_truth(
-    rec: _Recorder,
+    rec: PictureRecorder,
     labels_of: Callable[[int], NDArray[np.uint16]],
     *,
     default: NDArray[np.uint16],
@@ -261,7 +262,7 @@ def trial_anatomy(
     return TrialAnatomy(objects, tuple(nudges))
 
 
-class _Recorder:
+class PictureRecorder:
     """Loop hooks that keep what the pictures need."""
 
     def __init__(self) -> None:
@@ -289,12 +290,16 @@ def run_trial(
     out: str | Path | None = None,
     progress: bool = False,
     step_pictures: bool = True,
+    record: str | Path | None = None,
 ) -> TrialOutcome:
     """Build the scene, run NudgeSeg through the simulated robot, score the result.
 
     With ``out`` the trial's files (labels, result, steps, pictures, animation) are
     written there; ``step_pictures=False`` leaves out the full-size ``step_NN.png`` of
     every nudge (about 1.7 MB each at 800x600; ``run.gif`` still shows every step).
+    With ``record`` (a new or empty folder) every frame, camera move and nudge is also
+    written there as a recording with ground-truth labels
+    (:mod:`nudgeseg.robot.recording`), which ``nudgeseg segment`` replays.
     """
     t0 = time.perf_counter()
     world_cfg = spec.world
@@ -310,7 +315,15 @@ def run_trial(
             eps_angle_deg=spec.eps_angle_deg,
             seed=spec.seed,
         )
-        rec = _Recorder()
+        rec = PictureRecorder()
+        driven: Robot = robot
+        if record is not None:
+            driven = RecordingRobot(
+                robot,
+                record,
+                labels_of=robot.oracle.labels,
+                source=_recording_source(spec),
+            )
 
         def on_step(
             r: StepRecord, b: Frame, a: Frame, f: FlowResult, lab: NDArray[np.uint16]
@@ -324,7 +337,7 @@ def run_trial(
                 )
 
         hooks = LoopHooks(on_active=rec.on_active, on_step=on_step)
-        result = run_nudgeseg(robot, flow, config=spec.method, seed=spec.seed, hooks=hooks)
+        result = run_nudgeseg(driven, flow, config=spec.method, seed=spec.seed, hooks=hooks)
         gt = robot.oracle.labels(result.frame.index)
         scores = score_segmentation(result.labels, gt)
         pile_gt = active_pile_truth(rec, robot.oracle.labels, default=gt)
@@ -356,6 +369,19 @@ def run_trial(
         world.close()
 
 
+def _recording_source(spec: TrialSpec) -> dict[str, Any]:
+    """What a recording of a simulated trial says about where it came from."""
+    return {
+        "kind": "simulator",
+        "objects": spec.objects,
+        "seed": spec.seed,
+        "robot": spec.robot,
+        "count": spec.count,
+        "flow": spec.flow,
+        "max_nudges": spec.method.max_nudges,
+    }
+
+
 def _step_json(r: StepRecord) -> dict[str, Any]:
     d = dataclasses.asdict(r)
     d["timings"] = dataclasses.asdict(r.timings) | {
@@ -366,7 +392,7 @@ def _step_json(r: StepRecord) -> dict[str, Any]:
 
 
 def write_trial(
-    outcome: TrialOutcome, rec: _Recorder, out: Path, *, step_pictures: bool = True
+    outcome: TrialOutcome, rec: PictureRecorder, out: Path, *, step_pictures: bool = True
 ) -> None:
     """Write labels, ground truth, result/steps JSON and the pictures of a trial
     (``step_NN.png`` only with ``step_pictures``)."""
@@ -376,6 +402,21 @@ def write_trial(
     io.write_png(out / "labels.png", res.labels)
     io.write_png(out / "gt_labels.png", outcome.gt_labels)
     io.write_json(out / "result.json", outcome.summary())
+    write_steps_and_pictures(
+        res, rec, out, gt_labels=outcome.gt_labels, step_pictures=step_pictures
+    )
+
+
+def write_steps_and_pictures(
+    res: NudgeSegResult,
+    rec: PictureRecorder,
+    out: Path,
+    *,
+    gt_labels: NDArray[np.uint16] | None = None,
+    step_pictures: bool = True,
+) -> None:
+    """Write ``steps.json``, the active step's pictures, ``step_NN.png`` (with
+    ``step_pictures``), ``final.png`` (beside ``gt_labels`` where given) and ``run.gif``."""
     io.write_json(out / "steps.json", [_step_json(r) for r in res.steps])
     frames_gif = []
     if rec.active is not None:
@@ -417,8 +458,11 @@ def write_trial(
         frames_gif.append(shown_before)
         frames_gif.append(shown_after)
     final = viz.overlay(res.frame.image, res.labels, text="final segmentation")
-    truth = viz.overlay(res.frame.image, outcome.gt_labels, text="ground truth")
-    io.write_png(out / "final.png", np.concatenate([final, truth], 1))
+    if gt_labels is None:
+        io.write_png(out / "final.png", final)
+    else:
+        truth = viz.overlay(res.frame.image, gt_labels, text="ground truth")
+        io.write_png(out / "final.png", np.concatenate([final, truth], 1))
     frames_gif.append(final)
     small = [f[::2, ::2] for f in frames_gif]
     io.write_gif(out / "run.gif", np.stack(small))
