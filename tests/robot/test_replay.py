@@ -213,3 +213,16 @@ def test_a_simulated_run_recorded_and_segmented_gives_the_same_labels(tmp_path: 
     result = json.loads((seg / "result.json").read_text())
     assert result["same_decisions"] is True
     assert result["iou"] == json.loads((run / "result.json").read_text())["iou"]
+
+
+def test_run_refuses_a_record_folder_that_is_not_new_before_any_work(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    (tmp_path / "rec").mkdir()
+    (tmp_path / "rec" / "old.txt").write_text("")
+    out = tmp_path / "run"
+    argv = ["run", "--width", "64", "--height", "48", "--out", str(out)]
+    assert main([*argv, "--record", str(tmp_path / "rec")]) == EXIT_BAD_INPUT
+    assert "--record" in capsys.readouterr().err and not out.exists()
+    assert main([*argv, "--record", str(out)]) == EXIT_BAD_INPUT
+    assert "its own folder" in capsys.readouterr().err and not out.exists()
