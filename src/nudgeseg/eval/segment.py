@@ -114,10 +114,26 @@ def segment_recording(
         None if gt is None else score_segmentation(result.labels, gt),
     )
     if out is not None:
-        d = io.ensure_dir(out)
-        io.write_png(d / "labels.png", result.labels)
-        if gt is not None:
-            io.write_png(d / "gt_labels.png", gt)
-        io.write_json(d / "result.json", outcome.summary())
-        write_steps_and_pictures(result, rec, d, gt_labels=gt, step_pictures=step_pictures)
+        write_outputs(
+            out, result, rec, outcome.summary(), gt_labels=gt, step_pictures=step_pictures
+        )
     return outcome
+
+
+def write_outputs(
+    out: str | Path,
+    result: NudgeSegResult,
+    rec: PictureRecorder,
+    summary: dict[str, Any],
+    *,
+    gt_labels: NDArray[np.uint16] | None = None,
+    step_pictures: bool = True,
+) -> None:
+    """Write a run's ``labels.png``, ``gt_labels.png`` (where given), ``result.json``
+    (``summary``) and the pictures of :func:`~nudgeseg.eval.trial.write_steps_and_pictures`."""
+    d = io.ensure_dir(out)
+    io.write_png(d / "labels.png", result.labels)
+    if gt_labels is not None:
+        io.write_png(d / "gt_labels.png", gt_labels)
+    io.write_json(d / "result.json", summary)
+    write_steps_and_pictures(result, rec, d, gt_labels=gt_labels, step_pictures=step_pictures)
