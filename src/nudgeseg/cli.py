@@ -244,6 +244,39 @@ def cmd_segment(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_live(args: argparse.Namespace) -> int:
+    """Run NudgeSeg on a live camera, instructing a person to make the moves."""
+    from nudgeseg.cli_config import method_config_from_args
+    from nudgeseg.eval.live import run_live
+    from nudgeseg.robot.live import LiveRobot, StillnessConfig, load_camera_json
+
+    setup = load_camera_json(args.camera_json)
+    method = method_config_from_args(args)
+    stillness = StillnessConfig(still_frames=args.still_frames)
+    out = Path(args.out)
+    k = setup.intrinsics
+    # A new or empty folder: a live run cannot be redone, so nothing there is replaced.
+    # Room for the run's files, its recording and an instruction picture a call (x2).
+    _check_run_out(out, overwrite=False, pixels=2 * k.width * k.height, nudges=method.max_nudges)
+    robot = LiveRobot(args.camera, setup, out, stillness=stillness, manual=args.manual)
+    try:
+        print(
+            f"nudgeseg live: camera {args.camera}, flow {args.flow}, seed {args.seed}, "
+            f"budget {method.max_nudges} nudges -> {args.out}",
+            flush=True,
+        )
+        o = run_live(robot, out, flow=args.flow, config=method, seed=args.seed,
+                     source={"camera": args.camera})  # fmt: skip
+    finally:
+        robot.close()
+    print(
+        f"done in {o.seconds:.1f} s: {o.result.n_nudges} nudges, "
+        f"{o.summary(args.camera)['segments']} segments ({o.result.termination})"
+    )
+    print(f"pictures: {args.out}/final.png, {args.out}/run.gif; recording: {o.recording}")
+    return 0
+
+
 _SCENE_BYTES_PER_PIXEL = 40  # frames, labels, depth and flow .npy, contact sheet
 _RUN_BYTES_PER_PIXEL = 12  # labels, final.png, run.gif, active_*.png (measured: ~8)
 _STEP_BYTES_PER_PIXEL = 4  # one step_NN.png (1.7 MB at 800x600)
@@ -369,6 +402,38 @@ def build_parser() -> argparse.ArgumentParser:
         variants=True,
     )  # fmt: skip
     p.set_defaults(func=cmd_segment)
+
+    p = sub.add_parser(
+        "live", help="run NudgeSeg on a camera, with a person (or another robot) nudging"
+    )
+    p.add_argument(
+        "--camera", required=True, metavar="SOURCE",
+        help="what cv2.VideoCapture opens: a device index, a stream URL or an image-sequence "
+        "pattern such as frames/%%06d.png",
+    )  # fmt: skip
+    p.add_argument(
+        "--camera-json", required=True, metavar="FILE",
+        help="intrinsics, table plane and first pose, as in a recording's camera.json",
+    )  # fmt: skip
+    p.add_argument("--out", required=True, help="output folder (new or empty)")
+    p.add_argument("--flow", default="dis", choices=SEGMENT_FLOWS, help="flow backend: dis or pwc")
+    p.add_argument(
+        "--seed",
+        type=bounded_int("--seed", 0, MAX_SEED),
+        default=0,
+        help="seed of the method's random choices",
+    )
+    p.add_argument(
+        "--still-frames", type=bounded_int("--still-frames", 0, 10_000), default=10,
+        help="after motion, this many still frames end a wait; 0: no wait, every call takes "
+        "the next frame (an image sequence whose frames are already at rest)",
+    )  # fmt: skip
+    p.add_argument(
+        "--manual", action="store_true",
+        help="wait for Enter after each instruction instead of watching for stillness",
+    )  # fmt: skip
+    add_method_args(p, variants=True)
+    p.set_defaults(func=cmd_live)
 
     from nudgeseg.eval.cli_eval import add_parsers as add_eval_parsers
 
