@@ -92,6 +92,25 @@ class Recording:
         raise KeyError(f"no frame {index} in the recording {self.path}")
 
 
+def camera_json(
+    intrinsics: CameraIntrinsics,
+    table: TablePlane,
+    frames: list[dict[str, Any]],
+    **extra: Any,
+) -> dict[str, Any]:
+    """The content of a ``camera.json`` (the one format, written by recordings and by
+    ``nudgeseg calibrate``): intrinsics, the table plane in the world, the pose
+    convention, the frame entries (``index``, ``taken_by``, ``pose``, ...) and any
+    ``extra`` top-level keys, which readers ignore."""
+    return {
+        "intrinsics": intrinsics.to_dict(),
+        "table": {"normal": list(table.normal), "offset": table.offset},
+        "convention": CONVENTION,
+        "frames": frames,
+        **extra,
+    }
+
+
 def _nudge_json(step: int, before: int, report: NudgeReport, asked: dict[str, Any]) -> str:
     rec = {
         "step": step,
@@ -148,15 +167,9 @@ class RecordingRobot:
         return self.robot.intrinsics
 
     def _write_meta(self) -> None:
-        table = self._table or TablePlane()
         io.write_json(
             self.out / "camera.json",
-            {
-                "intrinsics": self.robot.intrinsics.to_dict(),
-                "table": {"normal": list(table.normal), "offset": table.offset},
-                "convention": CONVENTION,
-                "frames": self._frames,
-            },
+            camera_json(self.robot.intrinsics, self._table or TablePlane(), self._frames),
         )
         io.write_json(
             self.out / "recording.json",
@@ -366,6 +379,39 @@ def _labels(root: Path, frames: list[RecordedFrame]) -> dict[int, NDArray[np.uin
             )
         out[f.frame.index] = lab
     return out
+
+
+@dataclass(frozen=True)
+class CameraFile:
+    """A ``camera.json`` read on its own by :func:`read_camera_json`."""
+
+    intrinsics: CameraIntrinsics
+    table: TablePlane  # in the world; z = 0 when absent
+    poses: dict[int, NDArray[np.float64]]  # (4, 4) camera-to-world by frame index
+
+
+def read_camera_json(path: str | Path) -> CameraFile:
+    """Read the intrinsics, table and frame poses of a ``camera.json`` (of a recording,
+    of ``nudgeseg calibrate``, or of ``nudgeseg scene``, whose file has intrinsics only).
+
+    Raises :class:`RecordingError` naming the file and the problem.
+    """
+    p = Path(path)
+    cam = _read_json(p)
+    if not isinstance(cam, dict):
+        raise RecordingError(f"{p}: must be a JSON object")
+    k = _intrinsics(p, cam)
+    table = _table(p, cam)
+    poses: dict[int, NDArray[np.float64]] = {}
+    entries = cam.get("frames", [])
+    if not isinstance(entries, list):
+        raise RecordingError(f"{p}: 'frames' must be a list")
+    for n, e in enumerate(entries):
+        index = _field(p, f"frames[{n}]", e, "index")
+        if not isinstance(index, int):
+            raise RecordingError(f"{p}: frames[{n}] index {index!r} is not an integer")
+        poses[index] = _array(p, f"frames[{n}] pose", _field(p, f"frames[{n}]", e, "pose"), (4, 4))
+    return CameraFile(k, table, poses)
 
 
 def load_recording(path: str | Path) -> Recording:
