@@ -124,6 +124,41 @@ def cmd_scene(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    """Estimate intrinsics and the table plane from checkerboard images; write camera.json."""
+    from nudgeseg import io
+    from nudgeseg.robot.calibrate import calibrate, parse_board, write_calibration
+    from nudgeseg.robot.recording import read_camera_json
+
+    board = parse_board(args.board)
+    square_m = args.square_mm / 1000.0
+    out = Path(args.out)
+    if out.is_dir():
+        raise ValueError(f"--out {out} is a folder; give the camera.json file to write")
+    io.check_output_dir(out.parent if str(out.parent) else Path("."), what="--out's folder")
+    fixed = read_camera_json(args.fix_intrinsics).intrinsics if args.fix_intrinsics else None
+    images = [io.read_image(p) for p in args.images]
+    table_view = len(images) - 1 if args.table_view is None else args.table_view
+    if not 0 <= table_view < len(images):
+        raise ValueError(f"--table-view {table_view} is not one of the images 0..{len(images) - 1}")
+    cal = calibrate(
+        images, board=board, square_m=square_m, table_view=table_view, intrinsics=fixed,
+        model=args.intrinsics_model, names=list(args.images),
+    )  # fmt: skip
+    write_calibration(out, cal, board=board, square_m=square_m, images=list(args.images))
+    k = cal.intrinsics
+    fit = "given" if cal.model == "fixed" else f"{cal.model} model, rms {cal.rms_px:.2f} px"
+    n = cal.table_camera.normal
+    print(
+        f"intrinsics ({fit}, {cal.views} view{'' if cal.views == 1 else 's'}): "
+        f"fx {k.fx:.1f}, fy {k.fy:.1f}, cx {k.cx:.1f}, cy {k.cy:.1f} px; "
+        f"table from {args.images[table_view]}: camera "
+        f"{cal.camera_height_m * 1000:.1f} mm above it, normal in the camera frame "
+        f"({n[0]:.3f}, {n[1]:.3f}, {n[2]:.3f}), rms {cal.table_rms_px:.2f} px; written to {out}"
+    )
+    return 0
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     """Run one NudgeSeg trial end to end in the simulator and write its outputs."""
     from nudgeseg import io
@@ -308,6 +343,44 @@ def build_parser() -> argparse.ArgumentParser:
         help="camera translation in its own frame, m",
     )
     p.set_defaults(func=cmd_scene)
+
+    from nudgeseg.cli_config import bounded_int
+
+    p = sub.add_parser(
+        "calibrate",
+        help="intrinsics and table plane from images of a checkerboard on the table",
+    )
+    p.add_argument("images", nargs="+", help="grey or colour images of the board, one size")
+    p.add_argument(
+        "--board", required=True, help="inner corners COLSxROWS (a 10x7-square board: 9x6)"
+    )
+    p.add_argument(
+        "--square-mm",
+        required=True,
+        type=bounded_float("--square-mm", 1.0, 500.0),
+        help="side of a square, mm",
+    )
+    p.add_argument("--out", required=True, help="camera.json to write")
+    p.add_argument(
+        "--table-view",
+        type=bounded_int("--table-view", 0, 10**6),
+        default=None,
+        help="index of the image whose board lies where the objects will be (default: last)",
+    )
+    p.add_argument(
+        "--intrinsics-model",
+        choices=("full", "simple"),
+        default="full",
+        help="full: fx, fy, cx, cy (3 images or more); simple: one focal length, principal "
+        "point at the centre (1 image or more); distortion is zero in both",
+    )
+    p.add_argument(
+        "--fix-intrinsics",
+        metavar="FILE",
+        default=None,
+        help="use the intrinsics of this camera.json and fit only the table",
+    )
+    p.set_defaults(func=cmd_calibrate)
 
     from nudgeseg.cli_config import add_method_args
     from nudgeseg.perception.flow import FLOW_BACKENDS
