@@ -194,3 +194,27 @@ def test_bad_cameras_and_camera_json_exit_2_in_one_line(
     err = _bad(tmp_path, capsys, camera, small)
     assert "frame 0 is 320x240" in err and "100x240" in err
     shutil.rmtree(tmp_path / "frames")
+
+
+@pytest.mark.slow
+def test_a_simulator_recording_played_through_live_gives_the_segment_labels(
+    tmp_path: Path,
+) -> None:
+    """The issue's check: a MuJoCo run recorded with --record, laid out as an image
+    sequence and run through `live`, gives the labels `segment` gives on the recording.
+    (The scene is one whose pushes all touch something: a person reports no contact, so
+    live counts every push as a contact.)"""
+    scene = ["--objects", "rocks", "--width", "400", "--height", "300", "--seed", "3"]
+    run, rec, seg = tmp_path / "run", tmp_path / "rec", tmp_path / "seg"
+    budget = ["--max-nudges", "4"]
+    assert main(["run", *scene, *budget, "--out", str(run), "--record", str(rec)]) == 0
+    assert all(n.contact for n in load_recording(rec).nudges)
+    assert main(["segment", str(rec), "--out", str(seg)]) == 0
+    camera = _sequence(rec, tmp_path / "frames")
+    argv = ["live", "--camera", camera, "--camera-json", str(rec / "camera.json")]
+    out = tmp_path / "live"
+    assert main([*argv, "--out", str(out), "--still-frames", "0", "--seed", "3", *budget]) == 0
+    got, want = io.read_labels(out / "labels.png"), io.read_labels(seg / "labels.png")
+    assert got.any()
+    np.testing.assert_array_equal(got, want)
+    np.testing.assert_array_equal(want, io.read_labels(run / "labels.png"))
