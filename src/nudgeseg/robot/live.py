@@ -39,7 +39,7 @@ from nudgeseg.robot.interface import Frame, NudgeReport
 
 # The recording loader's parsing of camera.json, shared so that a recording's camera.json
 # is a valid --camera-json and both refuse the same mistakes with the same words.
-from nudgeseg.robot.recording import _array, _field, _intrinsics, _read_json, _table
+from nudgeseg.robot.recording import read_camera_json
 
 
 class LiveCameraError(ValueError):
@@ -68,19 +68,14 @@ def load_camera_json(path: str | Path) -> CameraSetup:
     pose is the identity. Raises :class:`~nudgeseg.robot.recording.RecordingError` (a
     ``ValueError``) with one line naming the file and the problem.
     """
-    p = Path(path)
-    cam = _read_json(p)
-    if not isinstance(cam, dict):
-        raise LiveCameraError(f"{p}: must be a JSON object")
-    k = _intrinsics(p, cam)
-    table = _table(p, cam)
-    if "pose" in cam:
-        pose = _array(p, "pose", cam["pose"], (4, 4))
-    elif isinstance(cam.get("frames"), list) and cam["frames"]:
-        pose = _array(p, "frames[0] pose", _field(p, "frames[0]", cam["frames"][0], "pose"), (4, 4))
+    cam = read_camera_json(path)
+    if cam.pose is not None:
+        pose = cam.pose
+    elif cam.poses:
+        pose = cam.poses[min(cam.poses)]
     else:
         pose = np.eye(4)
-    return CameraSetup(k, table, pose)
+    return CameraSetup(cam.intrinsics, cam.table, pose)
 
 
 @dataclass(frozen=True)

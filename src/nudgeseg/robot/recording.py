@@ -388,6 +388,7 @@ class CameraFile:
     intrinsics: CameraIntrinsics
     table: TablePlane  # in the world; z = 0 when absent
     poses: dict[int, NDArray[np.float64]]  # (4, 4) camera-to-world by frame index
+    pose: NDArray[np.float64] | None = None  # (4, 4) a top-level "pose", where given
 
 
 def read_camera_json(path: str | Path) -> CameraFile:
@@ -411,7 +412,8 @@ def read_camera_json(path: str | Path) -> CameraFile:
         if not isinstance(index, int):
             raise RecordingError(f"{p}: frames[{n}] index {index!r} is not an integer")
         poses[index] = _array(p, f"frames[{n}] pose", _field(p, f"frames[{n}]", e, "pose"), (4, 4))
-    return CameraFile(k, table, poses)
+    pose = _array(p, "pose", cam["pose"], (4, 4)) if "pose" in cam else None
+    return CameraFile(k, table, poses, pose)
 
 
 def load_recording(path: str | Path) -> Recording:
