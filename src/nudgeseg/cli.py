@@ -7,6 +7,7 @@ import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -354,14 +355,8 @@ def _check_run_out(out: Path, *, overwrite: bool, pixels: int, nudges: int) -> l
     return []
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The argument parser of every sub-command."""
-    parser = argparse.ArgumentParser(
-        prog="nudgeseg",
-        description="Segment unseen objects by nudging them (NudgeSeg, ICRA 2020).",
-    )
-    sub = parser.add_subparsers(dest="command", required=True)
-
+def _add_scene_parser(sub: Any) -> None:
+    """The ``scene`` sub-command."""
     from nudgeseg.cli_config import bounded_float
 
     p = sub.add_parser("scene", help="build a simulated scene and write frames and ground truth")
@@ -377,7 +372,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.set_defaults(func=cmd_scene)
 
-    from nudgeseg.cli_config import bounded_int
+
+def _add_calibrate_parser(sub: Any) -> None:
+    """The ``calibrate`` sub-command."""
+    from nudgeseg.cli_config import bounded_float, bounded_int
 
     p = sub.add_parser(
         "calibrate",
@@ -415,6 +413,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.set_defaults(func=cmd_calibrate)
 
+
+def _add_run_parsers(sub: Any) -> None:
+    """The ``run`` and ``demo`` sub-commands."""
     from nudgeseg.cli_config import add_method_args
     from nudgeseg.perception.flow import FLOW_BACKENDS
 
@@ -450,7 +451,10 @@ def build_parser() -> argparse.ArgumentParser:
             p.set_defaults(out="nudgeseg-demo", seed=3, overwrite=True)
         p.set_defaults(func=cmd_run)
 
-    from nudgeseg.cli_config import MAX_SEED, bounded_int
+
+def _add_segment_parser(sub: Any) -> None:
+    """The ``segment`` sub-command (replay a recording)."""
+    from nudgeseg.cli_config import MAX_SEED, add_method_args, bounded_int
     from nudgeseg.eval.segment import SEGMENT_FLOWS
 
     p = sub.add_parser(
@@ -475,6 +479,12 @@ def build_parser() -> argparse.ArgumentParser:
         variants=True,
     )  # fmt: skip
     p.set_defaults(func=cmd_segment)
+
+
+def _add_live_parser(sub: Any) -> None:
+    """The ``live`` sub-command (a camera, a person nudging)."""
+    from nudgeseg.cli_config import MAX_SEED, add_method_args, bounded_int
+    from nudgeseg.eval.segment import SEGMENT_FLOWS
 
     p = sub.add_parser(
         "live", help="run NudgeSeg on a camera, with a person (or another robot) nudging"
@@ -508,6 +518,19 @@ def build_parser() -> argparse.ArgumentParser:
     add_method_args(p, variants=True)
     p.set_defaults(func=cmd_live)
 
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of every sub-command."""
+    parser = argparse.ArgumentParser(
+        prog="nudgeseg",
+        description="Segment unseen objects by nudging them (NudgeSeg, ICRA 2020).",
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+    _add_scene_parser(sub)
+    _add_calibrate_parser(sub)
+    _add_run_parsers(sub)
+    _add_segment_parser(sub)
+    _add_live_parser(sub)
     from nudgeseg.eval.cli_eval import add_parsers as add_eval_parsers
 
     add_eval_parsers(sub)

@@ -145,6 +145,24 @@ def calibrate(
         No images, images of different sizes, an image without the board (named), too
         few views for the model, a bad ``table_view``, ``square_m`` or ``model``.
     """
+    _, label, table_view, (h, w) = _check_inputs(
+        images, square_m, table_view, intrinsics, model, names
+    )
+    obj = board_points(*board, square_m)
+    uvs = [_corners_or_raise(img, board, name) for name, img in zip(label, images, strict=True)]
+    found, model, used, rms = _fit_intrinsics(obj, uvs, (w, h), intrinsics, model)
+    return _table_pose(obj, uvs[table_view], found, label[table_view], model, used, table_view, rms)
+
+
+def _check_inputs(
+    images: Sequence[NDArray[np.uint8]],
+    square_m: float,
+    table_view: int,
+    intrinsics: CameraIntrinsics | None,
+    model: str,
+    names: Sequence[str] | None,
+) -> tuple[int, list[str], int, tuple[int, int]]:
+    """The checks of :func:`calibrate`: (view count, names, table view index, (H, W))."""
     n = len(images)
     label = list(names) if names is not None else [f"image {i}" for i in range(n)]
     if n == 0:
@@ -177,17 +195,30 @@ def calibrate(
             f"the fixed intrinsics are for {intrinsics.width}x{intrinsics.height} images, "
             f"the images are {w}x{h}"
         )
-    obj = board_points(*board, square_m)
-    uvs = []
-    for name, img in zip(label, images, strict=True):
-        uv = find_corners(img, board)
-        if uv is None:
-            raise CalibrationError(
-                f"{name}: no {board[0]}x{board[1]} checkerboard found (is all of it in view, "
-                "and are COLSxROWS its inner corners?)"
-            )
-        uvs.append(uv)
+    return n, label, table_view, (h, w)
 
+
+def _corners_or_raise(
+    img: NDArray[np.uint8], board: tuple[int, int], name: str
+) -> NDArray[np.float32]:
+    uv = find_corners(img, board)
+    if uv is None:
+        raise CalibrationError(
+            f"{name}: no {board[0]}x{board[1]} checkerboard found (is all of it in view, "
+            "and are COLSxROWS its inner corners?)"
+        )
+    return uv
+
+
+def _fit_intrinsics(
+    obj: NDArray[np.float32],
+    uvs: list[NDArray[np.float32]],
+    size: tuple[int, int],
+    intrinsics: CameraIntrinsics | None,
+    model: str,
+) -> tuple[CameraIntrinsics, str, int, float]:
+    """The intrinsics (fixed, or fitted by the model): (intrinsics, model, views, rms px)."""
+    n, (w, h) = len(uvs), size
     if intrinsics is not None:
         k, used, rms, model = intrinsics.matrix, 1, float("nan"), "fixed"
     else:
@@ -207,11 +238,23 @@ def calibrate(
         if not np.all(np.isfinite(k)) or k[0, 0] <= 0 or k[1, 1] <= 0:
             raise CalibrationError(f"the fit gave no usable intrinsics ({k.tolist()})")
     found = CameraIntrinsics(w, h, float(k[0, 0]), float(k[1, 1]), float(k[0, 2]), float(k[1, 2]))
+    return found, model, used, rms
 
-    uv = uvs[table_view]
+
+def _table_pose(
+    obj: NDArray[np.float32],
+    uv: NDArray[np.float32],
+    found: CameraIntrinsics,
+    name: str,
+    model: str,
+    used: int,
+    table_view: int,
+    rms: float,
+) -> Calibration:
+    """The table view's board pose (solvePnP) as the camera pose over the table."""
     ok, rvec, tvec = cv2.solvePnP(obj, uv, found.matrix, None, flags=cv2.SOLVEPNP_IPPE)
     if not ok:
-        raise CalibrationError(f"{label[table_view]}: the board's pose could not be estimated")
+        raise CalibrationError(f"{name}: the board's pose could not be estimated")
     rvec, tvec = cv2.solvePnPRefineLM(obj, uv, found.matrix, None, rvec, tvec)
     table_rms = _rms(obj, uv, found.matrix, rvec, tvec)
     r_cb, _ = cv2.Rodrigues(rvec)
