@@ -17,6 +17,7 @@ import json
 import multiprocessing as mp
 import os
 import time
+from collections import Counter
 from concurrent.futures import ProcessPoolExecutor
 from typing import Any
 
@@ -58,6 +59,8 @@ def _one(job: tuple) -> tuple:
     out = os.path.join(args.pictures, f"{args.objects}_{seed}") if args.pictures else None
     o = run_trial(spec, out=out)
     s = o.scores
+    anatomy = o.anatomy.to_dict() if o.anatomy is not None else None
+    reasons = [r.reason for r in o.result.steps]
     return (
         seed,
         s.iou,
@@ -69,6 +72,8 @@ def _one(job: tuple) -> tuple:
         o.result.n_nudges,
         o.result.termination,
         time.perf_counter() - t,
+        anatomy,
+        reasons,
     )
 
 
@@ -109,6 +114,30 @@ def main() -> None:
         f"MEAN iou {m[0]:.3f} dr50 {m[1]:.3f} dr75 {m[2]:.3f} iou_s {m[3]:.3f} "
         f"nudges {np.mean([r[7] for r in rows]):.1f}  ({args.objects}, {args.flow}, {args.robot})"
     )
+    _print_anatomy(rows)
+
+
+def _print_anatomy(rows: list[tuple]) -> None:
+    """Pooled failure anatomy of the trials: objects by class, nudges by outcome, and
+    each nudge reason's outcomes (where the nudges of each phase go)."""
+    objects: Counter[str] = Counter()
+    nudges: Counter[str] = Counter()
+    by_reason: dict[str, Counter[str]] = {}
+    for r in rows:
+        anatomy, reasons = r[10], r[11]
+        if anatomy is None:
+            continue
+        objects.update(anatomy["objects"])
+        nudges.update(anatomy["nudges"])
+        for reason, n in zip(reasons, anatomy["per_nudge"], strict=False):
+            by_reason.setdefault(reason, Counter())[n["outcome"]] += 1
+    for title, counts in (("objects", objects), ("nudges", nudges)):
+        total = max(sum(counts.values()), 1)
+        cells = "  ".join(f"{k} {100 * v / total:.1f}%" for k, v in counts.items() if v)
+        print(f"ANATOMY {title} ({total}): {cells}")
+    for reason, counts in sorted(by_reason.items()):
+        cells = "  ".join(f"{k} {v}" for k, v in counts.most_common())
+        print(f"  {reason:26s} {sum(counts.values()):4d}: {cells}")
 
 
 if __name__ == "__main__":

@@ -27,14 +27,16 @@ from nudgeseg.robot.recording import RecordingRobot, load_recording  # noqa: E40
 
 BUDGET = 6
 # The fake pile's settings of tests/perception/test_loop.py (blobs ~50 px across at
-# 1000 px/m); with them and seed 2 every nudge touches a blob and the run finds 3.
+# 1000 px/m) and the paper's policy; with them and seed 2 every nudge touches a blob
+# and the run finds 3.
 CONFIG = NudgeSegConfig(
     camera_translation_m=(0.015, 0.0, 0.0),
+    camera_baseline_ratio=None,
     pile=PileConfig(border_px=12),
     first_nudge_distance_m=0.012,
     policy=PolicyConfig(distance_m=0.012, boundary_offset_px=4.0),
     max_nudges=BUDGET,
-)
+).without("explore-policy", "belief-verification")
 
 
 @pytest.fixture(scope="module")
@@ -111,17 +113,18 @@ def _assert_same_run(
     assert result["nudges"] == json.loads((segmented / "result.json").read_text())["nudges"]
     for name in ("final.png", "run.gif", "steps.json", "instruction.png"):
         assert (live_out / name).is_file(), name
-    # The live run's own recording holds the same frames, and the nudges as asked.
+    # The live run's own recording holds the same frames (those it used: a run that
+    # verifies early stops before the recording ends), and the nudges as asked.
     again = load_recording(live_out / "recording")
     original = load_recording(recorded)
-    assert len(again.frames) == len(original.frames)
-    for a, b in zip(again.frames, original.frames, strict=True):
+    assert len(again.frames) == 2 + result["nudges"] <= len(original.frames)
+    for a, b in zip(again.frames, original.frames, strict=False):
         assert a.taken_by == b.taken_by
         np.testing.assert_array_equal(a.frame.image, b.frame.image)
         if not same_moves:
             continue
         np.testing.assert_allclose(a.frame.pose, b.frame.pose, atol=1e-9)  # commanded moves
-    for n, m in zip(again.nudges, original.nudges, strict=True):
+    for n, m in zip(again.nudges, original.nudges, strict=False):
         assert n.contact and n.pushed_m == n.distance_m
         if same_moves:
             np.testing.assert_allclose(n.point_px, m.point_px, atol=1e-6)

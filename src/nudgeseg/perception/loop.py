@@ -46,6 +46,8 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from nudgeseg.geometry import pixel_rays
+from nudgeseg.perception.belief import BeliefConfig, PileBelief
 from nudgeseg.perception.checks import MIN_OBJECT_AREA_PX
 from nudgeseg.perception.cluster import ClusterConfig, MotionSegmentation
 from nudgeseg.perception.flow import FlowEstimator, FlowResult
@@ -67,6 +69,7 @@ from nudgeseg.perception.pile import (
     PileEstimate,
     PileNotFoundError,
     find_pile,
+    raised_mask,
     rho_in_view,
 )
 from nudgeseg.perception.policy import Policy, PolicyConfig, PolicyView, make_policy
@@ -90,6 +93,7 @@ __all__ = [
     "NudgeSegResult",
     "LoopHooks",
     "run_nudgeseg",
+    "camera_move",
 ]
 
 StepKind = Literal["active", "interactive", "verification"]
@@ -106,11 +110,20 @@ class NudgeSegConfig:
     policy: PolicyConfig = field(default_factory=PolicyConfig)  # Sec. II-B-1
     masks: MaskConfig = field(default_factory=MaskConfig)  # Algorithm 1
     termination: TerminationConfig = field(default_factory=TerminationConfig)  # Sec. II-C
+    belief: BeliefConfig = field(default_factory=BeliefConfig)  # addition, see belief.py
     # The smallest object, pixels (see nudgeseg.perception.checks.MIN_OBJECT_AREA_PX):
     # smaller clusters, segments and split-off parts go, smaller segments are not nudged.
     min_object_area_px: int = MIN_OBJECT_AREA_PX
     # Active-step camera motion, camera frame (x right, y down, z forward), metres.
     camera_translation_m: tuple[float, float, float] = (0.03, 0.0, 0.0)
+    # Addition (None = off, as printed: the paper moves the camera by a fixed amount it
+    # does not give): the camera move is scaled to this fraction of the distance from
+    # the camera to the table along its optical axis, in the direction of
+    # camera_translation_m. The parallax that separates the pile from the table grows
+    # with baseline / distance, so a fixed move that suits a close view (0.32 m) sees
+    # too little at 0.75 m: on tuning seeds 0-20 of ycb the hull held 66 % of the
+    # objects with 3 cm and 100 % with 9.4 cm (ratio 0.125); rocks 96 -> 100 % (4 cm).
+    camera_baseline_ratio: float | None = 0.125
     # Push lengths count from first contact. 5 mm moves the pushed rock 5-7 mm
     # (~10 px at 0.32 m), well inside what DIS tracks; longer pushes topple stacked
     # objects, whose flow fails. The first push, into the whole pile, is a little longer
@@ -173,6 +186,9 @@ class NudgeSegConfig:
             raise ValueError(
                 "camera_translation_m must be non-zero: the active step needs parallax"
             )
+        ratio = self.camera_baseline_ratio
+        if ratio is not None and not (np.isfinite(ratio) and 0 < ratio <= 1):
+            raise ValueError(f"camera_baseline_ratio must be in (0, 1] or None, got {ratio}")
         for name in ("first_nudge_distance_m", "large_nudge_distance_m"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
@@ -184,6 +200,30 @@ class NudgeSegConfig:
                 raise ValueError(f"{name} must be >= 0, got {value}")
         if self.max_nudges < 1:
             raise ValueError(f"max_nudges must be >= 1, got {self.max_nudges}")
+
+
+def camera_move(frame: Frame, config: NudgeSegConfig) -> NDArray[np.float64]:
+    """The active step's camera translation (camera frame, metres) from ``frame``.
+
+    ``config.camera_translation_m``, or with ``camera_baseline_ratio`` that direction
+    scaled to the ratio times the distance from the camera to the table along its
+    optical axis. A view whose axis misses the table (or lies in it) keeps the
+    unscaled translation.
+    """
+    t = np.asarray(config.camera_translation_m, dtype=np.float64)
+    ratio = config.camera_baseline_ratio
+    if ratio is None:
+        return t
+    k = frame.intrinsics
+    origin, rays = pixel_rays(np.array([[k.cx, k.cy]]), k, frame.pose)
+    normal = np.asarray(frame.table.normal, dtype=np.float64)
+    denom = float(rays[0] @ normal)
+    if abs(denom) < 1e-9:
+        return t
+    distance = (frame.table.offset - float(origin @ normal)) / denom
+    if not np.isfinite(distance) or distance <= 0:
+        return t
+    return t / np.linalg.norm(t) * ratio * distance
 
 
 def _replace_path(config: Any, path: str, value: Any) -> Any:
@@ -217,6 +257,13 @@ ADDITIONS: dict[str, Addition] = _additions(
         "pile.ignore_out_of_view",
         False,
         "rho of pixels whose flow leaves the view is no evidence of the pile",
+    ),
+    Addition(
+        "scaled-baseline",
+        "II-A",
+        "camera_baseline_ratio",
+        None,
+        "the camera move is scaled to the distance to the table, for the same parallax",
     ),
     Addition(
         "camera-compensation",
@@ -294,6 +341,20 @@ ADDITIONS: dict[str, Addition] = _additions(
         "masks.merge",
         False,
         "neighbours that moved as one body and were never seen apart are merged",
+    ),
+    Addition(
+        "explore-policy",
+        "II-B-1",
+        "policy.kind",
+        "eigen",
+        "nudges go to never-moved parts of the pile and unconfirmed segments (belief.py)",
+    ),
+    Addition(
+        "belief-verification",
+        "II-C",
+        "termination.use_belief",
+        False,
+        "verification skips confirmed segments and parts of the pile already explained",
     ),
     Addition(
         "explore-unexplained",
@@ -408,6 +469,7 @@ class _Nudge:
     reason: str
     kappa: float = float("nan")
     timings: StepTimings = StepTimings()  # deciding it (and, active step, finding the pile)
+    region: NDArray[np.bool_] | None = None  # the unexplored region aimed at, before grid
 
 
 @dataclass
@@ -458,6 +520,8 @@ class _Run:
         self.labels: NDArray[np.uint16] = np.zeros((0, 0), np.uint16)
         self.before: Frame | None = None
         self.last: _Perceived | None = None
+        # What the nudges so far showed about the pile (an addition, belief.py).
+        self.belief: PileBelief | None = None
 
     @property
     def budget_left(self) -> int:
@@ -504,16 +568,18 @@ class _Run:
             before.image, after.image, fr.flow, valid=valid, roi=self._roi()
         )
         t3 = time.perf_counter()
-        refinement, motion_j, motion_valid = self._propagate(fr.flow, motion, valid)
-        lost = 0
-        if valid is not None and cfg.termination.resume_on_lost_flow:
+        refinement, motion_j, motion_valid, clusters = self._propagate(fr.flow, motion, valid)
+        lost, lost_mask = 0, None
+        if valid is not None:
+            lost_mask = self.pile & ~valid
             lost = lost_area(
-                self.pile & ~valid,
+                lost_mask,
                 labels,
                 motion.labels,
                 margin_px=cfg.termination.lost_margin_px,
             )
         self._carry(fr.flow, refinement)
+        self._believe(nudge, fr.flow, clusters, refinement, bool(report.contact), lost_mask, lost)
         t4 = time.perf_counter()
         timings = StepTimings(
             flow_s=t2 - t1, segmentation_s=t3 - t2, propagation_s=t4 - t3, robot_s=t1 - t0
@@ -544,9 +610,10 @@ class _Run:
         flow: NDArray[np.float32],
         motion: MotionSegmentation,
         valid: NDArray[np.bool_] | None,
-    ) -> tuple[Refinement, NDArray[np.float32], NDArray[np.bool_]]:
+    ) -> tuple[Refinement, NDArray[np.float32], NDArray[np.bool_], NDArray[np.uint16]]:
         """Warp ``H_i`` and the clusters to the after grid, then Algorithm 1 and the
-        additions after it (regularisation, merging by motion evidence)."""
+        additions after it (regularisation, merging by motion evidence); also returns
+        the warped clusters."""
         cfg, labels = self.cfg, self.labels
         close = cfg.masks.close_radius_px
         # The previous hypothesis and this nudge's clusters and object motion live on the
@@ -579,7 +646,7 @@ class _Run:
             evidence=self.evidence,
             config=cfg.masks,
         )
-        return refinement, motion_j, motion_valid
+        return refinement, motion_j, motion_valid, clusters
 
     def _carry(self, flow: NDArray[np.float32], refinement: Refinement) -> None:
         """Carry the run's other masks (window, pile, regions) to the after grid."""
@@ -587,6 +654,40 @@ class _Run:
         self.window.carry(flow, close_radius_px=close)
         self.pile = warp_mask(self.pile, flow, close_radius_px=close) | (refinement.labels > 0)
         self.regions = [warp_mask(m, flow, close_radius_px=close) for m in self.regions]
+
+    def _believe(
+        self,
+        nudge: _Nudge,
+        flow: NDArray[np.float32],
+        clusters: NDArray[np.uint16],
+        refinement: Refinement,
+        contact: bool,
+        lost_mask: NDArray[np.bool_] | None,
+        lost_px: int,
+    ) -> None:
+        """Carry the belief to the after grid and take in what this nudge showed."""
+        if self.belief is None:
+            return
+        close = self.cfg.masks.close_radius_px
+        self.belief.carry(flow, close_radius_px=close)
+        if nudge.region is not None:
+            region = warp_mask(nudge.region, flow, close_radius_px=close)
+            self.belief.record_attempt(region, nudge.direction, clusters > 0)
+        self.belief.observe(
+            clusters,
+            refinement.events,
+            refinement.labels,
+            contact=contact,
+            lost=lost_mask,
+            lost_px=lost_px if self.cfg.termination.resume_on_lost_flow else 0,
+            min_area_px=self.cfg.min_object_area_px,
+        )
+
+    def _unexplored(self) -> list[NDArray[np.bool_]]:
+        """The parts of the pile no nudge moved and no segment explains (belief.py)."""
+        if self.belief is None:
+            return []
+        return self.belief.unexplored(self.pile, self.labels, config=self.cfg.termination)
 
     def _commit(self, before: Frame, nudge: _Nudge, p: _Perceived, *, split: bool) -> StepRecord:
         """Record a perceived step, update the convergence window and call the hook."""
@@ -633,7 +734,7 @@ class _Run:
         cfg = self.cfg
         t0 = time.perf_counter()
         frame0 = self.robot.observe()
-        frame1 = self.robot.move_camera(np.asarray(cfg.camera_translation_m, dtype=np.float64))
+        frame1 = self.robot.move_camera(camera_move(frame0, cfg))
         t1 = time.perf_counter()
         # Reference = the moved view: rho, the pile and N_1 come out in the pixels of the
         # view the robot stays at and nudges from.
@@ -648,6 +749,16 @@ class _Run:
         if self.hooks.on_active is not None:
             self.hooks.on_active(frame0, frame1, active_flow, pile)
         self.pile_estimate, self.pile = pile, pile.hull.copy()
+        raised = None
+        if cfg.belief.raised_parallax_px is not None:
+            raised = raised_mask(
+                active_flow.flow,
+                active_flow.uncertainty,
+                min_parallax_px=cfg.belief.raised_parallax_px,
+                max_rho=cfg.max_flow_uncertainty or cfg.belief.raised_parallax_px,
+                homography_config=cfg.cluster,
+            )
+        self.belief = PileBelief.empty(pile.hull.shape, cfg.belief, raised=raised)
         large = cfg.single_large_nudge
         nudge = _Nudge(
             "active",
@@ -681,8 +792,13 @@ class _Run:
                 self.pile_estimate,
                 len(self.steps),
                 self.cfg.min_object_area_px,
+                belief=self.belief,
+                unexplored=tuple(self._unexplored()),
+                pile_mask=self.pile,
             )
             d = self.policy.choose(view, self.rng)
+            if d is None:
+                return True  # the policy has nothing left to learn: verify
             nudge = _Nudge(
                 "interactive",
                 d.point_px,
@@ -692,6 +808,7 @@ class _Run:
                 d.reason,
                 kappa=d.kappa,
                 timings=StepTimings(policy_s=time.perf_counter() - t0),
+                region=d.region,
             )
             _, record = self.step(nudge)
             if self.labels.any() and record.convergence <= self.cfg.termination.tau_converge:
@@ -703,6 +820,8 @@ class _Run:
         from its far side into the pile; a new motion means the hypothesis was
         incomplete. A push that touched nothing is tried again from another side."""
         tc, offset = self.cfg.termination, self.cfg.policy.boundary_offset_px
+        if tc.use_belief and self.belief is not None:
+            return self._verify_unexplored() if tc.explore_unexplained else "confirmed"
         self.regions = (
             unexplained_regions(self.pile, self.labels, config=tc) if tc.explore_unexplained else []
         )
@@ -745,11 +864,49 @@ class _Run:
                 tried = []
         return "confirmed"
 
+    def _verify_unexplored(self) -> Verdict:
+        """:meth:`verify_unexplained` with the belief: each part of the pile no nudge
+        moved is pushed until it moves or was tried ``belief.max_region_attempts``
+        times, from another side after each push that revealed nothing."""
+        offset = self.cfg.policy.boundary_offset_px
+        assert self.belief is not None
+        while regions := self._unexplored():
+            if self.budget_left <= 0:
+                return "budget"
+            region = regions[0]
+            t0 = time.perf_counter()
+            pv, pu = np.nonzero(self.pile)
+            point, direction = verification_nudge(
+                region,
+                offset_px=offset,
+                avoid=self.labels > 0,
+                not_from=self.belief.tried_directions(region),
+                towards=np.array([pu.mean(), pv.mean()]) if pu.size else None,
+            )
+            nudge = _Nudge(
+                "verification",
+                point,
+                direction,
+                self.cfg.policy.distance_m * self.belief.retry_factor,
+                label=0,
+                reason="verification_unexplained",
+                timings=StepTimings(policy_s=time.perf_counter() - t0),
+                region=region,
+            )
+            _, record = self.step(nudge, split_of=self._incomplete)
+            if record.split:
+                return "incomplete"
+        return "confirmed"
+
     def verify_segments(self) -> Verdict:
         """Sec. II-C: each segment once, towards its geometric centre; a split (the
         segment gets more than one descendant) means the hypothesis was incomplete."""
         offset = self.cfg.policy.boundary_offset_px
         pending = [e.label for e in self.history.at(self.steps[-1].index)]
+        if self.cfg.termination.use_belief and self.belief is not None:
+            # A segment a nudge moved as one body since it was revealed passed the test.
+            confirmed = self.belief.confirmed()
+            pending = [q for q in pending if q not in confirmed]
         while pending:
             if self.budget_left <= 0:
                 return "budget"

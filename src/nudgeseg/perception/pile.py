@@ -17,6 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from nudgeseg.perception.checks import check_flow, check_map
+from nudgeseg.perception.cluster import ClusterConfig, compensate_camera_motion
 from nudgeseg.perception.morphology import disk, open_mask
 
 __all__ = [
@@ -26,6 +27,7 @@ __all__ = [
     "find_pile",
     "rho_in_view",
     "rho_threshold",
+    "raised_mask",
 ]
 
 #: sigma of a normal distribution per unit of its median absolute deviation.
@@ -350,3 +352,48 @@ def find_pile(
         blob_centroid=blob_centroid,
         chosen_hull_polygon=chosen_hull,
     )
+
+
+def raised_mask(
+    flow: NDArray[np.float32],
+    rho: NDArray[np.float32],
+    *,
+    min_parallax_px: float,
+    max_rho: float,
+    homography_config: ClusterConfig | None = None,
+    close_radius_px: int = 5,
+    open_radius_px: int = 3,
+) -> NDArray[np.bool_]:
+    """Pixels that stand out of the table plane in the camera move's flow (an addition).
+
+    The table is a plane, so between the two views of the active step its image moves
+    by a homography; a point above the table moves differently by its parallax. The
+    homography is fitted by RANSAC to the flow where ``rho <= max_rho``
+    (:func:`~nudgeseg.perception.cluster.compensate_camera_motion`), and a pixel is
+    raised where its flow is trusted and leaves that homography by at least
+    ``min_parallax_px``. On tuning seeds 0-5 of ycb with a 9.4 cm move the object
+    pixels of the pile had a median parallax of 6-13 px, the table's 0.1-0.4 px.
+    A closing joins the rims, an opening removes speckle.
+
+    Parameters
+    ----------
+    flow : (H, W, 2) float32 flow of the camera move, (dx, dy) pixels.
+    rho : (H, W) float32 its uncertainty.
+    min_parallax_px, max_rho : the thresholds above, pixels and rho units.
+    homography_config : the fit's RANSAC settings (``ClusterConfig``'s).
+
+    Returns
+    -------
+    (H, W) bool.
+    """
+    flow = check_flow("flow", flow)
+    rho = check_map("rho", rho, shape=flow.shape[:2])
+    trusted = rho <= max_rho
+    residual, _ = compensate_camera_motion(
+        flow, valid=trusted, config=homography_config or ClusterConfig()
+    )
+    raised = (np.hypot(residual[..., 0], residual[..., 1]) >= min_parallax_px) & trusted
+    out = raised.view(np.uint8)
+    if close_radius_px > 0:
+        out = np.asarray(cv2.morphologyEx(out, cv2.MORPH_CLOSE, disk(close_radius_px)))
+    return open_mask(out, open_radius_px) > 0

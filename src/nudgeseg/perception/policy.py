@@ -31,6 +31,7 @@ ablation, both built from a :class:`PolicyConfig` by :func:`make_policy`.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
@@ -39,8 +40,10 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy import ndimage
 
+from nudgeseg.perception.belief import PileBelief
 from nudgeseg.perception.checks import MIN_OBJECT_AREA_PX, check_flow, check_labels, check_mask
 from nudgeseg.perception.pile import PileEstimate
+from nudgeseg.perception.termination import verification_nudge
 
 __all__ = [
     "NoSegmentError",
@@ -51,6 +54,7 @@ __all__ = [
     "Policy",
     "EigenPolicy",
     "RandomPolicy",
+    "ExplorePolicy",
     "POLICIES",
     "make_policy",
     "cluster_statistics",
@@ -80,7 +84,9 @@ class NoSegmentError(ValueError):
 class PolicyConfig:
     """Knobs of the nudging policy (Sec. II-B-1)."""
 
-    kind: str = "eigen"  # key of POLICIES the loop builds: "eigen" (the paper), "random"
+    # Key of POLICIES the loop builds: "explore" (default, an addition), "eigen" (the
+    # paper's), "random" (the ablation).
+    kind: str = "explore"
     tau_kappa: float = 1.5  # τ, condition-number threshold below which κ_* is noise
     distance_m: float = 0.005  # push length of a nudge after first contact, metres
     boundary_offset_px: float = 6.0  # how far outside the segment the tool starts, pixels
@@ -127,6 +133,7 @@ class NudgeDecision:
     direction_px: NDArray[np.float64]  # (2,) unit push direction in the image, (du, dv)
     reason: str  # which rule picked it, e.g. "second_largest_kappa"
     distance_m: float = PolicyConfig.distance_m  # push length after first contact, metres
+    region: NDArray[np.bool_] | None = None  # the unexplored region aimed at, if any
 
 
 def cluster_statistics(
@@ -371,7 +378,8 @@ def _random(
 _Decider = Callable[
     [list[ClusterStats], NDArray[np.uint16], PolicyConfig, np.random.Generator], NudgeDecision
 ]
-_DECIDERS: dict[str, _Decider] = {"eigen": _eigen, "random": _random}
+# The explore policy's rule among the segments it still has to learn about is the paper's.
+_DECIDERS: dict[str, _Decider] = {"eigen": _eigen, "random": _random, "explore": _eigen}
 
 
 def retry_from_pile(
@@ -404,6 +412,12 @@ class PolicyView:
     pile: PileEstimate  # the active step's pile (Sec. II-A), in the view nudged from
     step: int  # index the nudge will have (1 for the first interactive nudge)
     min_area_px: int = MIN_OBJECT_AREA_PX  # the smallest object, pixels
+    # What the nudges so far showed (nudgeseg.perception.belief); None outside the loop.
+    belief: PileBelief | None = None
+    # The parts of the pile no nudge moved and no segment explains, largest first.
+    unexplored: tuple[NDArray[np.bool_], ...] = ()
+    # The pile as the loop carries it (the active step's hull plus the segments).
+    pile_mask: NDArray[np.bool_] | None = None
 
 
 @runtime_checkable
@@ -412,8 +426,9 @@ class Policy(Protocol):
 
     name: str
 
-    def choose(self, view: PolicyView, rng: np.random.Generator) -> NudgeDecision:
-        """The next nudge; it must not raise for a hypothesis without segments."""
+    def choose(self, view: PolicyView, rng: np.random.Generator) -> NudgeDecision | None:
+        """The next nudge, or None when nothing is left to learn (the loop then goes on
+        to verification); it must not raise for a hypothesis without segments."""
         ...
 
 
@@ -425,7 +440,11 @@ class _ConfiguredPolicy:
     def __init__(self, config: PolicyConfig | None = None) -> None:
         self.config = config if config is not None else PolicyConfig()
 
-    def choose(self, view: PolicyView, rng: np.random.Generator) -> NudgeDecision:
+    def choose(self, view: PolicyView, rng: np.random.Generator) -> NudgeDecision | None:
+        """The next nudge (:meth:`decide`; never None for eigen and random)."""
+        return self.decide(view, rng)
+
+    def decide(self, view: PolicyView, rng: np.random.Generator) -> NudgeDecision:
         """:func:`choose_nudge` with this policy's rule; :func:`retry_from_pile` if no
         segment can be nudged (label 0, reason ``"no_segment_pile_retry"``)."""
         try:
@@ -459,7 +478,75 @@ class RandomPolicy(_ConfiguredPolicy):
     name = "random"
 
 
-POLICIES.update(eigen=EigenPolicy, random=RandomPolicy)
+class ExplorePolicy(_ConfiguredPolicy):
+    """Addition: spend each nudge where it can still teach something (the default).
+
+    With the belief of :mod:`nudgeseg.perception.belief`:
+
+    1. an unexplored part of the pile (never moved, no segment; largest first) is
+       pushed across, from its far side towards the pile's centre, from another side
+       after each push that revealed nothing (reason ``"explore_unmoved"``);
+    2. otherwise the paper's rule (second largest κ along ``v_min``) picks among the
+       segments that are not yet confirmed (moved as one body since they were
+       revealed); a segment without flow statistics is pushed towards its centre;
+    3. otherwise nothing is left to learn: None, and the loop verifies; but with no
+       segment at all, the pile is pushed again (:func:`retry_from_pile`).
+
+    Every push is ``retry_factor`` times longer after pushes that touched something and
+    showed no motion. Without a belief (outside the loop) it is the eigen policy.
+    """
+
+    name = "explore"
+
+    def choose(self, view: PolicyView, rng: np.random.Generator) -> NudgeDecision | None:
+        """The next nudge by the rules of the class docstring."""
+        belief = view.belief
+        if belief is None or (not view.unexplored and not view.labels.any()):
+            # Nothing segmented and nothing unexplored: the pile retry of the others.
+            return self.decide(view, rng)
+        scale = belief.retry_factor
+        distance = self.config.distance_m * scale
+        offset = self.config.boundary_offset_px
+        if view.unexplored:
+            region = view.unexplored[0]
+            pile = view.pile_mask if view.pile_mask is not None else view.pile.hull
+            pv, pu = np.nonzero(pile)
+            point, direction = verification_nudge(
+                region,
+                offset_px=offset,
+                avoid=view.labels > 0,
+                not_from=belief.tried_directions(region),
+                towards=np.array([pu.mean(), pv.mean()]) if pu.size else None,
+            )
+            return NudgeDecision(
+                0, float("nan"), point, direction, "explore_unmoved", distance, region
+            )
+        confirmed = belief.confirmed()
+        stats = [
+            s
+            for s in cluster_statistics(
+                view.flow, view.labels, valid=view.flow_valid, min_flow_px=self.config.min_flow_px
+            )
+            if s.area >= view.min_area_px and s.label not in confirmed
+        ]
+        if stats:
+            d = _eigen(stats, view.labels, self.config, rng)
+            return dataclasses.replace(d, distance_m=distance)
+        areas = np.bincount(view.labels.ravel())
+        open_ = [
+            k for k in range(1, len(areas)) if areas[k] >= view.min_area_px and k not in confirmed
+        ]
+        if not open_:
+            return None
+        k = max(open_, key=lambda q: areas[q])
+        mask = view.labels == k
+        point, direction = verification_nudge(
+            mask, offset_px=offset, avoid=(view.labels > 0) & ~mask
+        )
+        return NudgeDecision(k, float("nan"), point, direction, "explore_no_statistics", distance)
+
+
+POLICIES.update(eigen=EigenPolicy, random=RandomPolicy, explore=ExplorePolicy)
 
 
 def make_policy(config: PolicyConfig | None = None) -> Policy:

@@ -75,6 +75,13 @@ class TerminationConfig:
     # about as wide as the motion next to the object's segment. Lost flow counts only
     # this far from the segments and as a solid area (an opening of half this radius).
     lost_margin_px: int = 10
+    # Addition: with the loop's belief (belief.py), verification pushes only the
+    # segments not yet confirmed (a nudge moved them as one body since they were
+    # revealed: the test verification makes) and the parts of the pile that no nudge
+    # moved, each until it moved or was tried belief.max_region_attempts times. False
+    # verifies every segment once and each unexplained region up to
+    # unexplained_attempts pushes.
+    use_belief: bool = True
 
     def __post_init__(self) -> None:
         if self.n_compare < 1:

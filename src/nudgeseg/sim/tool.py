@@ -39,8 +39,11 @@ class ToolConfig:
     max_descents: int = 6  # tries to find free table space before the push start
     backoff_m: float = 0.01  # how far to retreat against the push when blocked, m
     # A nudge's distance counts from the first contact: the probe advances up to this far
-    # to find the object (an image point lifted to the table lies behind what it sees).
-    max_approach_m: float = 0.06
+    # to find the object (a guarded move). An image point lifted to the table lies behind
+    # what it sees, by the object's height times the tangent of the viewing angle: 10-27
+    # cm for the taller YCB boxes at the YCB camera's 30 degree tilt, measured by ray
+    # casts along the pushes that touched nothing with the earlier 6 cm limit.
+    max_approach_m: float = 0.3
 
     def validate(self) -> None:
         """Raise ValueError naming the first bad value."""

@@ -1,0 +1,233 @@
+"""What the nudges so far have shown about the pile: the belief an exploring policy acts on.
+
+Not in the paper. The paper's policy (Sec. II-B-1) looks only at the flow of the last
+nudge inside the current segments, so it keeps pushing objects it has already
+separated and never pushes an object no nudge has moved yet: on YCB the runs ended with
+a third of the objects never moved. The loop keeps a :class:`PileBelief` across the
+nudges of a run, in the pixels of the latest frame, and hands it to the policy:
+
+- ``moved``: every pixel some nudge's motion clusters covered. The part of the pile
+  (Sec. II-A's hull, grown by the segments) that is neither moved nor a segment is
+  *unexplored*: an object may sit there that no nudge has moved yet.
+- ``tried``: pushes aimed at an unexplored region that revealed nothing (no new motion
+  there). A region tried ``max_region_attempts`` times is explained as table, or as
+  something that does not move.
+- ``confirmations``: per segment, how many nudges moved it as one body since it was
+  revealed (created, split off or merged). A segment that moved again without
+  splitting passed the test of the paper's verification (Sec. II-C: a push that does
+  not split it); it is *confirmed* and is not pushed again.
+- ``retry_factor``: after pushes that touched something but showed no motion (a
+  perception miss on a low-texture object, or a push too short to move it), the next
+  push is longer by this factor.
+- A disruptive nudge (one that lost its flow over an object's worth of the pile, a
+  topple) puts every segment near the lost area back in question.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from nudgeseg.perception.masks import SegmentEvent, warp_mask
+from nudgeseg.perception.morphology import near_segments
+from nudgeseg.perception.termination import TerminationConfig, unexplained_regions
+
+__all__ = ["BeliefConfig", "PileBelief"]
+
+
+@dataclass(frozen=True)
+class BeliefConfig:
+    """Knobs of the belief over the pile (an addition, used by the ``explore`` policy)."""
+
+    # Pushes at an unexplored region that reveal nothing before it counts as explained.
+    max_region_attempts: int = 3
+    # A push into a region counts as "revealed nothing" when less than this share of the
+    # region moved.
+    region_moved_fraction: float = 0.2
+    # Nudges a segment must move as one body after it was revealed to be confirmed.
+    confirm_moves: int = 1
+    # Push length factor after each push that touched something and showed no motion,
+    # and its cap.
+    retry_distance_factor: float = 2.0
+    max_retry_factor: float = 4.0
+    # A segment within this distance of a disruptive nudge's lost flow is put back in
+    # question, pixels.
+    disrupted_margin_px: int = 10
+    # Where an object may sit unmoved: the pixels of the pile that the active step's
+    # camera move showed raised above the table by at least this parallax, pixels
+    # (nudgeseg.perception.pile.raised_mask). None: the whole pile, table included, so
+    # that a region is as large as the pile and one push cannot test it.
+    raised_parallax_px: float | None = 1.5
+
+    def __post_init__(self) -> None:
+        if self.max_region_attempts < 1:
+            raise ValueError(f"max_region_attempts must be >= 1, got {self.max_region_attempts}")
+        if not 0.0 < self.region_moved_fraction <= 1.0:
+            raise ValueError(
+                f"region_moved_fraction must be in (0, 1], got {self.region_moved_fraction}"
+            )
+        if self.confirm_moves < 0:
+            raise ValueError(f"confirm_moves must be >= 0, got {self.confirm_moves}")
+        if not 1.0 <= self.retry_distance_factor <= self.max_retry_factor:
+            raise ValueError(
+                "need 1 <= retry_distance_factor <= max_retry_factor, got "
+                f"{self.retry_distance_factor} and {self.max_retry_factor}"
+            )
+        if self.raised_parallax_px is not None and not self.raised_parallax_px > 0:
+            raise ValueError(
+                f"raised_parallax_px must be positive or None, got {self.raised_parallax_px}"
+            )
+        if self.disrupted_margin_px < 0:
+            raise ValueError(f"disrupted_margin_px must be >= 0, got {self.disrupted_margin_px}")
+
+
+@dataclass
+class _Tried:
+    """A push at an unexplored region that revealed nothing."""
+
+    region: NDArray[np.bool_]  # the region pushed, latest grid
+    direction: NDArray[np.float64]  # (2,) unit image direction of the push
+
+
+@dataclass
+class PileBelief:
+    """The belief over the pile, in the pixels of the latest frame (module docstring)."""
+
+    config: BeliefConfig
+    moved: NDArray[np.bool_]  # (H, W) pixels some nudge's clusters covered
+    tried: list[_Tried] = field(default_factory=list)
+    confirmations: dict[int, int] = field(default_factory=dict)  # label -> moves as one
+    retry_factor: float = 1.0  # push length factor for the next nudge
+    # (H, W) where the active step saw something above the table; None: anywhere.
+    raised: NDArray[np.bool_] | None = None
+
+    @classmethod
+    def empty(
+        cls,
+        shape: tuple[int, int],
+        config: BeliefConfig | None = None,
+        *,
+        raised: NDArray[np.bool_] | None = None,
+    ) -> PileBelief:
+        """A belief before any nudge: nothing moved, nothing tried, nothing confirmed."""
+        config = config if config is not None else BeliefConfig()
+        return cls(config, np.zeros(shape, bool), raised=raised)
+
+    # ------------------------------------------------------------------ queries
+
+    def confirmed(self) -> frozenset[int]:
+        """Labels of the segments that moved as one body often enough since revealed."""
+        need = self.config.confirm_moves
+        return frozenset(k for k, n in self.confirmations.items() if n >= need)
+
+    def unexplored(
+        self,
+        pile: NDArray[np.bool_],
+        labels: NDArray[np.uint16],
+        *,
+        config: TerminationConfig | None = None,
+    ) -> list[NDArray[np.bool_]]:
+        """The parts of ``pile`` no nudge moved and no segment explains, largest first,
+        less the regions tried ``max_region_attempts`` times (see
+        :func:`~nudgeseg.perception.termination.unexplained_regions` for the shape
+        rules)."""
+        candidates = pile & ~self.moved
+        if self.raised is not None:
+            candidates &= self.raised
+        regions = unexplained_regions(
+            candidates, labels, config=config if config is not None else TerminationConfig()
+        )
+        return [r for r in regions if self.attempts(r) < self.config.max_region_attempts]
+
+    def attempts(self, region: NDArray[np.bool_]) -> int:
+        """Pushes at ``region`` (tried regions overlapping half of it or of themselves)."""
+        area = int(np.count_nonzero(region))
+        n = 0
+        for t in self.tried:
+            overlap = int(np.count_nonzero(t.region & region))
+            if overlap * 2 >= min(area, int(np.count_nonzero(t.region))) and overlap > 0:
+                n += 1
+        return n
+
+    def tried_directions(self, region: NDArray[np.bool_]) -> NDArray[np.float64] | None:
+        """(M, 2) directions of the pushes at ``region`` that revealed nothing, or None."""
+        dirs = [t.direction for t in self.tried if np.any(t.region & region)]
+        return np.array(dirs) if dirs else None
+
+    # ------------------------------------------------------------------ updates
+
+    def carry(self, flow: NDArray[np.float32], *, close_radius_px: int) -> None:
+        """Warp every mask of the belief by a nudge's flow (before -> after)."""
+        self.moved = warp_mask(self.moved, flow, close_radius_px=close_radius_px)
+        if self.raised is not None:
+            self.raised = warp_mask(self.raised, flow, close_radius_px=close_radius_px)
+        for t in self.tried:
+            t.region = warp_mask(t.region, flow, close_radius_px=close_radius_px)
+        self.tried = [t for t in self.tried if t.region.any()]
+
+    def observe(
+        self,
+        clusters: NDArray[np.uint16],
+        events: Sequence[SegmentEvent],
+        labels: NDArray[np.uint16],
+        *,
+        contact: bool,
+        lost: NDArray[np.bool_] | None = None,
+        lost_px: int = 0,
+        min_area_px: int = 1,
+    ) -> None:
+        """Take in what one nudge showed (all on the after grid, after :meth:`carry`).
+
+        Parameters
+        ----------
+        clusters : (H, W) the nudge's motion clusters, warped to the after grid.
+        events : the refinement's events (one per segment of ``labels``).
+        labels : (H, W) the refined hypothesis.
+        contact : whether the robot reported touching something.
+        lost : optional (H, W) where the nudge's flow failed inside the pile.
+        lost_px : the solid lost area away from the segments (the loop's ``lost_area``).
+        min_area_px : the smallest object; ``lost_px`` of at least this is disruptive.
+        """
+        moving = clusters > 0
+        self.moved |= moving
+        self._confirm(events)
+        cfg = self.config
+        if moving.any() or not contact:
+            self.retry_factor = 1.0
+        else:
+            self.retry_factor = min(
+                self.retry_factor * cfg.retry_distance_factor, cfg.max_retry_factor
+            )
+        if lost is not None and lost_px >= min_area_px:
+            near = near_segments(
+                lost.view(np.uint8).astype(np.uint16), margin_px=cfg.disrupted_margin_px
+            )
+            for k in np.unique(labels[near & (labels > 0)]):
+                self.confirmations[int(k)] = 0
+
+    def _confirm(self, events: Sequence[SegmentEvent]) -> None:
+        """New confirmation counts from the refinement's events (module docstring)."""
+        children: dict[int, int] = {}
+        for e in events:
+            for p in e.parents:
+                children[p] = children.get(p, 0) + 1
+        out: dict[int, int] = {}
+        for e in events:
+            if len(e.parents) != 1 or children[e.parents[0]] != 1 or e.action == "split":
+                out[e.label] = 0  # revealed, split off or merged in this nudge
+                continue
+            before = self.confirmations.get(e.parents[0], 0)
+            out[e.label] = before + (1 if e.action == "updated" else 0)
+        self.confirmations = out
+
+    def record_attempt(
+        self, region: NDArray[np.bool_], direction: NDArray[np.float64], moved: NDArray[np.bool_]
+    ) -> None:
+        """Note a push at ``region`` (after grid) if less than ``region_moved_fraction``
+        of it moved (``moved``: the nudge's clusters on the after grid)."""
+        area = max(int(np.count_nonzero(region)), 1)
+        if np.count_nonzero(region & moved) < self.config.region_moved_fraction * area:
+            self.tried.append(_Tried(region.copy(), np.asarray(direction, dtype=np.float64)))
