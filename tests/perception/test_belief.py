@@ -211,3 +211,34 @@ def test_the_camera_move_is_scaled_to_the_distance_to_the_table() -> None:
     np.testing.assert_allclose(camera_move(up, NudgeSegConfig()), [0.03, 0.0, 0.0])
     with pytest.raises(ValueError, match="camera_baseline_ratio"):
         NudgeSegConfig(camera_baseline_ratio=0.0)
+
+
+def test_a_move_confirms_only_a_stable_mask_of_the_pushed_or_an_independent_segment() -> None:
+    prev = np.zeros((H, W), np.uint16)
+    prev[_box(20, 60, 20, 60)] = 1
+    prev[_box(20, 60, 100, 140)] = 2
+    prev[_box(100, 140, 20, 60)] = 3
+    now = prev.copy()
+    now[_box(60, 80, 100, 140)] = 2  # segment 2 grew by half: its mask is not stable
+    events = [_ev(1, "updated", (1,)), _ev(2, "updated", (2,)), _ev(3, "updated", (3,))]
+    b = PileBelief.empty((H, W))
+    b.observe(
+        np.zeros((H, W), np.uint16),
+        events,
+        now,
+        contact=True,
+        previous=prev,
+        target=1,
+        independent=frozenset(),
+    )
+    assert b.confirmations == {1: 1, 2: 0, 3: 0}  # 3 moved, but only along with the others
+    b.observe(
+        np.zeros((H, W), np.uint16),
+        events,
+        now,
+        contact=True,
+        previous=now,
+        target=1,
+        independent=frozenset({3}),
+    )
+    assert b.confirmations == {1: 2, 2: 0, 3: 1}

@@ -13,9 +13,10 @@ nudges of a run, in the pixels of the latest frame, and hands it to the policy:
   there). A region tried ``max_region_attempts`` times is explained as table, or as
   something that does not move.
 - ``confirmations``: per segment, how many nudges moved it as one body since it was
-  revealed (created, split off or merged). A segment that moved again without
-  splitting passed the test of the paper's verification (Sec. II-C: a push that does
-  not split it); it is *confirmed* and is not pushed again.
+  revealed (created, split off or merged) and kept its mask (IoU with its parent's
+  carried mask at least ``stable_iou``). A segment that moved again without splitting
+  or changing passed the test of the paper's verification (Sec. II-C: a push that does
+  not split it) and its convergence test; it is *confirmed* and not pushed again.
 - ``retry_factor``: after pushes that touched something but showed no motion (a
   perception miss on a low-texture object, or a push too short to move it), the next
   push is longer by this factor.
@@ -31,7 +32,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from nudgeseg.perception.masks import SegmentEvent, warp_mask
+from nudgeseg.perception.masks import SegmentEvent, iou_matrix, warp_mask
 from nudgeseg.perception.morphology import near_segments
 from nudgeseg.perception.termination import TerminationConfig, unexplained_regions
 
@@ -47,8 +48,14 @@ class BeliefConfig:
     # A push into a region counts as "revealed nothing" when less than this share of the
     # region moved.
     region_moved_fraction: float = 0.2
-    # Nudges a segment must move as one body after it was revealed to be confirmed.
+    # Nudges a segment must move as one body after it was revealed to be confirmed, each
+    # leaving its mask stable: IoU of at least stable_iou between the segment carried
+    # over by the nudge's flow and its refined mask (the paper's convergence test, per
+    # segment). On tuning seeds 0-11 "moved once" ended GrassMoss runs after 5.3 nudges
+    # with a quarter of the rocks half segmented; "moved twice" lifted its IoU 0.65 ->
+    # 0.71 but spent the whole budget on YCB.
     confirm_moves: int = 1
+    stable_iou: float | None = 0.8
     # Push length factor after each push that touched something and showed no motion,
     # and its cap.
     retry_distance_factor: float = 2.0
@@ -69,6 +76,8 @@ class BeliefConfig:
             raise ValueError(
                 f"region_moved_fraction must be in (0, 1], got {self.region_moved_fraction}"
             )
+        if self.stable_iou is not None and not 0.0 < self.stable_iou <= 1.0:
+            raise ValueError(f"stable_iou must be in (0, 1] or None, got {self.stable_iou}")
         if self.confirm_moves < 0:
             raise ValueError(f"confirm_moves must be >= 0, got {self.confirm_moves}")
         if not 1.0 <= self.retry_distance_factor <= self.max_retry_factor:
@@ -178,6 +187,9 @@ class PileBelief:
         lost: NDArray[np.bool_] | None = None,
         lost_px: int = 0,
         min_area_px: int = 1,
+        previous: NDArray[np.uint16] | None = None,
+        target: int = 0,
+        independent: frozenset[int] | None = None,
     ) -> None:
         """Take in what one nudge showed (all on the after grid, after :meth:`carry`).
 
@@ -190,10 +202,18 @@ class PileBelief:
         lost : optional (H, W) where the nudge's flow failed inside the pile.
         lost_px : the solid lost area away from the segments (the loop's ``lost_area``).
         min_area_px : the smallest object; ``lost_px`` of at least this is disruptive.
+        previous : optional (H, W) the previous hypothesis carried to the after grid
+            (``Ĥ_j``); with ``stable_iou`` a move counts only where the segment's mask
+            stayed that close to its parent's.
+        target : the label (in the previous hypothesis) the nudge was aimed at, 0 none.
+        independent : optional labels of ``labels`` that were seen to move apart from
+            every segment they touch. Without it any move counts; with it, a move
+            counts for the target's descendant and for these only: a segment that was
+            only ever shoved along with its neighbours was never tested on its own.
         """
         moving = clusters > 0
         self.moved |= moving
-        self._confirm(events)
+        self._confirm(events, self._stability(previous, labels), target, independent)
         cfg = self.config
         if moving.any() or not contact:
             self.retry_factor = 1.0
@@ -208,7 +228,22 @@ class PileBelief:
             for k in np.unique(labels[near & (labels > 0)]):
                 self.confirmations[int(k)] = 0
 
-    def _confirm(self, events: Sequence[SegmentEvent]) -> None:
+    def _stability(
+        self, previous: NDArray[np.uint16] | None, labels: NDArray[np.uint16]
+    ) -> dict[tuple[int, int], float] | None:
+        """IoU of each (parent, child) pair of segments, or None without ``stable_iou``."""
+        if previous is None or self.config.stable_iou is None:
+            return None
+        iou, rows, cols = iou_matrix(previous, labels)
+        return {(a, b): float(iou[i, j]) for i, a in enumerate(rows) for j, b in enumerate(cols)}
+
+    def _confirm(
+        self,
+        events: Sequence[SegmentEvent],
+        stability: dict[tuple[int, int], float] | None = None,
+        target: int = 0,
+        independent: frozenset[int] | None = None,
+    ) -> None:
         """New confirmation counts from the refinement's events (module docstring)."""
         children: dict[int, int] = {}
         for e in events:
@@ -220,7 +255,11 @@ class PileBelief:
                 out[e.label] = 0  # revealed, split off or merged in this nudge
                 continue
             before = self.confirmations.get(e.parents[0], 0)
-            out[e.label] = before + (1 if e.action == "updated" else 0)
+            stable = stability is None or (
+                stability.get((e.parents[0], e.label), 0.0) >= (self.config.stable_iou or 0.0)
+            )
+            tested = independent is None or e.parents[0] == target or e.label in independent
+            out[e.label] = before + (1 if e.action == "updated" and stable and tested else 0)
         self.confirmations = out
 
     def record_attempt(

@@ -59,6 +59,7 @@ from nudgeseg.perception.masks import (
     merge_by_motion,
     refine_hypothesis,
     regularize,
+    touching_pairs,
     warp_flow,
     warp_labels,
     warp_mask,
@@ -568,7 +569,9 @@ class _Run:
             before.image, after.image, fr.flow, valid=valid, roi=self._roi()
         )
         t3 = time.perf_counter()
-        refinement, motion_j, motion_valid, clusters = self._propagate(fr.flow, motion, valid)
+        refinement, motion_j, motion_valid, clusters, propagated = self._propagate(
+            fr.flow, motion, valid
+        )
         lost, lost_mask = 0, None
         if valid is not None:
             lost_mask = self.pile & ~valid
@@ -579,7 +582,9 @@ class _Run:
                 margin_px=cfg.termination.lost_margin_px,
             )
         self._carry(fr.flow, refinement)
-        self._believe(nudge, fr.flow, clusters, refinement, bool(report.contact), lost_mask, lost)
+        self._believe(
+            nudge, fr.flow, clusters, propagated, refinement, bool(report.contact), lost_mask, lost
+        )
         t4 = time.perf_counter()
         timings = StepTimings(
             flow_s=t2 - t1, segmentation_s=t3 - t2, propagation_s=t4 - t3, robot_s=t1 - t0
@@ -610,10 +615,12 @@ class _Run:
         flow: NDArray[np.float32],
         motion: MotionSegmentation,
         valid: NDArray[np.bool_] | None,
-    ) -> tuple[Refinement, NDArray[np.float32], NDArray[np.bool_], NDArray[np.uint16]]:
+    ) -> tuple[
+        Refinement, NDArray[np.float32], NDArray[np.bool_], NDArray[np.uint16], NDArray[np.uint16]
+    ]:
         """Warp ``H_i`` and the clusters to the after grid, then Algorithm 1 and the
         additions after it (regularisation, merging by motion evidence); also returns
-        the warped clusters."""
+        the warped clusters and the warped ``H_i`` (``Ĥ_j``)."""
         cfg, labels = self.cfg, self.labels
         close = cfg.masks.close_radius_px
         # The previous hypothesis and this nudge's clusters and object motion live on the
@@ -646,7 +653,7 @@ class _Run:
             evidence=self.evidence,
             config=cfg.masks,
         )
-        return refinement, motion_j, motion_valid, clusters
+        return refinement, motion_j, motion_valid, clusters, propagated
 
     def _carry(self, flow: NDArray[np.float32], refinement: Refinement) -> None:
         """Carry the run's other masks (window, pile, regions) to the after grid."""
@@ -660,6 +667,7 @@ class _Run:
         nudge: _Nudge,
         flow: NDArray[np.float32],
         clusters: NDArray[np.uint16],
+        propagated: NDArray[np.uint16],
         refinement: Refinement,
         contact: bool,
         lost_mask: NDArray[np.bool_] | None,
@@ -681,7 +689,16 @@ class _Run:
             lost=lost_mask,
             lost_px=lost_px if self.cfg.termination.resume_on_lost_flow else 0,
             min_area_px=self.cfg.min_object_area_px,
+            previous=propagated,
+            target=nudge.label,
+            independent=self._independent(refinement.labels),
         )
+
+    def _independent(self, labels: NDArray[np.uint16]) -> frozenset[int]:
+        """Segments seen to move apart from every segment they touch."""
+        pairs = touching_pairs(labels, reach_px=self.cfg.masks.adjacency_px)
+        tied = {k for a, b in pairs if not self.evidence.is_distinct(a, b) for k in (a, b)}
+        return frozenset(int(k) for k in np.unique(labels) if k > 0 and k not in tied)
 
     def _unexplored(self) -> list[NDArray[np.bool_]]:
         """The parts of the pile no nudge moved and no segment explains (belief.py)."""
@@ -903,7 +920,8 @@ class _Run:
         segment gets more than one descendant) means the hypothesis was incomplete."""
         offset = self.cfg.policy.boundary_offset_px
         pending = [e.label for e in self.history.at(self.steps[-1].index)]
-        if self.cfg.termination.use_belief and self.belief is not None:
+        tc = self.cfg.termination
+        if tc.use_belief and tc.skip_confirmed and self.belief is not None:
             # A segment a nudge moved as one body since it was revealed passed the test.
             confirmed = self.belief.confirmed()
             pending = [q for q in pending if q not in confirmed]

@@ -922,6 +922,11 @@ def _contacts(
     return {key: np.concatenate(v) for key, v in found.items()}
 
 
+def touching_pairs(labels: NDArray[np.uint16], *, reach_px: int) -> set[tuple[int, int]]:
+    """The pairs ``(a, b)``, ``a < b``, of segments that come within ``reach_px``."""
+    return set(_contacts(check_labels("labels", labels), reach_px))
+
+
 def merge_by_motion(
     refinement: Refinement,
     flow: NDArray[np.floating],

@@ -82,6 +82,8 @@ class TerminationConfig:
     # verifies every segment once and each unexplained region up to
     # unexplained_attempts pushes.
     use_belief: bool = True
+    # With use_belief: confirmed segments get no verification push of their own.
+    skip_confirmed: bool = True
 
     def __post_init__(self) -> None:
         if self.n_compare < 1:
