@@ -56,7 +56,8 @@ def _one(job: tuple) -> tuple:
         method=_config(json.loads(args.set)),
     )
     t = time.perf_counter()
-    out = os.path.join(args.pictures, f"{args.objects}_{seed}") if args.pictures else None
+    name = os.path.basename(os.path.normpath(args.objects))
+    out = os.path.join(args.pictures, f"{name}_{seed}") if args.pictures else None
     o = run_trial(spec, out=out)
     s = o.scores
     anatomy = o.anatomy.to_dict() if o.anatomy is not None else None
