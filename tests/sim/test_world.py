@@ -303,3 +303,25 @@ def test_interpenetration_at_start_is_a_fault(monkeypatch: pytest.MonkeyPatch) -
     monkeypatch.setattr("nudgeseg.sim.world._lowest_point", lambda group, quat: 0.0)
     with pytest.raises(SceneFault, match="interpenetration"):
         make_world("rocks", 1, config=SMALL, on_fault="raise")
+
+
+def test_the_probe_advances_until_it_touches_an_object_well_beyond_the_start() -> None:
+    """A guarded move: started 15 cm short of the leftmost object, the push still reaches
+    it (an image point lifted to the table lies behind a tall object by up to ~27 cm)."""
+    from nudgeseg.sim.tool import EMBODIMENTS, nudge
+
+    world = _world("rocks", 5)
+    centres = world.object_poses()[:, :3, 3]
+    k = int(np.argmin(centres[:, 0]))
+    start = centres[k, :2] - np.array([0.15, 0.0])
+    push = nudge(
+        world,
+        start,
+        np.array([1.0, 0.0]),
+        0.005,
+        config=EMBODIMENTS["arm"],
+        rng=np.random.default_rng(0),
+    )
+    assert push.contact
+    assert push.end[0] - push.start[0] > 0.10  # it travelled the gap before the contact
+    assert push.pushed_m == pytest.approx(0.005, abs=1e-3)

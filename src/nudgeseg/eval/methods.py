@@ -7,7 +7,8 @@ kinds:
 beyond the paper taken out (:data:`METHODS`); each is one simulated interaction
 through :func:`nudgeseg.eval.trial.run_trial`, scored on its final frame.
 
-- ``nudgeseg``: the default settings, with the run's robot (``--robot``, default arm).
+- ``nudgeseg``: the default settings (the exploring policy and the belief over the pile,
+  :mod:`nudgeseg.perception.belief`), with the run's robot (``--robot``, default arm).
 - ``paper``: NudgeSeg as printed, :meth:`NudgeSegConfig.paper()
   <nudgeseg.perception.loop.NudgeSegConfig.paper>` (every addition beyond the paper
   off), with the run's robot and nudge budget (``--max-nudges``).
@@ -16,8 +17,8 @@ through :func:`nudgeseg.eval.trial.run_trial`, scored on its final frame.
 - ``single-large-nudge``: one large nudge and no repeats; the regime the paper gives
   0-MMS (Sec. III-B: "a single large nudge as presented in the original work"). It is an
   ablation of NudgeSeg standing in the 0-MMS column, not 0-MMS (no event camera here).
-- ``random-policy``: nudges aimed at random segments, in random directions (Sec. II-B-1
-  ablated).
+- ``random-policy``: nudges aimed at random segments, in random directions, instead of
+  the exploring policy (Sec. II-B-1 ablated; verification keeps the belief).
 - ``no-propagation``: the previous hypothesis is merged without warping it by the flow.
 - ``no-verification``: the run ends at convergence, without the verification nudges.
 - ``oracle-flow``: the simulator's ground-truth flow instead of DIS.
