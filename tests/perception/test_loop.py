@@ -545,3 +545,24 @@ def test_paper_switches_off_every_addition_and_only_those() -> None:
     assert paper.max_nudges == default.max_nudges
     with pytest.raises(ValueError, match="'no-such-step'"):
         default.without("no-such-step")
+
+
+def test_with_the_belief_confirmed_segments_get_no_verification_push() -> None:
+    """Two separate squares, revealed by the first nudge and moved as one body each by the
+    next (the pushed one, and the other seen apart from every neighbour: it has none):
+    both are confirmed, the policy has nothing left to learn and the run is verified
+    without a verification push. As printed, each gets its verification push."""
+    a, b = _square(80, 110), _square(80, 190)
+    for without, kinds in (
+        ((), ["active", "interactive"]),
+        (WITHOUT_BELIEF, ["active", "interactive", "verification", "verification"]),
+    ):
+        res = run_nudgeseg(
+            FakeRobot(n_blobs=2, seed=0),
+            _ZeroFlow(),
+            config=SCRIPTED.without(*without),
+            segmenter=_Scripted(lambda n: lab(a, b)),
+        )
+        assert [s.kind for s in res.steps] == kinds
+        assert res.termination == "verified"
+        assert mean_iou(res.labels, lab(a, b)) == 1.0
