@@ -566,3 +566,34 @@ def test_with_the_belief_confirmed_segments_get_no_verification_push() -> None:
         assert [s.kind for s in res.steps] == kinds
         assert res.termination == "verified"
         assert mean_iou(res.labels, lab(a, b)) == 1.0
+
+
+def test_a_raised_part_of_the_pile_that_never_moves_is_pushed_from_three_sides() -> None:
+    """The camera move shows something raised inside the pile (parallax); no push makes
+    it move (the segmenter sees nothing). The exploring policy pushes it three times,
+    each from another side, then counts it as explained and falls back to the pile."""
+
+    def flow(call: int, shape: tuple[int, int]) -> np.ndarray:
+        out = np.zeros((*shape, 2), np.float32)
+        if call == 1:  # the camera move: 3 px of parallax over a square in the pile
+            out[100:150, 140:190] = (3.0, 0.0)
+        return out
+
+    res = run_nudgeseg(
+        FakeRobot(n_blobs=2, seed=0),
+        _ScriptedFlow(flow, _ring_rho),
+        config=dataclasses.replace(SCRIPTED, max_nudges=5),
+        segmenter=_Scripted(lambda n: np.zeros((240, 320), np.uint16)),
+        seed=0,
+    )
+    reasons = [s.reason for s in res.steps]
+    assert reasons == ["first_nudge", *["explore_unmoved"] * 3, "no_segment_pile_retry"]
+    d = np.array([s.direction_px for s in res.steps[1:4]])
+    assert d[0] @ d[1] < 0  # the second push comes from the opposite side
+    assert max(d[2] @ d[0], d[2] @ d[1]) < 0.9  # the third from yet another
+    for s in res.steps[1:4]:  # each starts outside the square and crosses it
+        ahead = s.point_px + np.arange(1, 80)[:, None] * s.direction_px
+        assert (
+            (ahead[:, 0] > 140) & (ahead[:, 0] < 190) & (ahead[:, 1] > 100) & (ahead[:, 1] < 150)
+        ).any()
+    assert res.termination == "budget"
