@@ -446,8 +446,13 @@ def write_steps_and_pictures(
         frames_gif.append(hull)
     for rec_step, before, after, labels in rec.steps:
         caption = f"step {rec_step.index} {rec_step.kind}: {rec_step.n_segments} segments"
+        why = rec_step.reason.replace("_", " ")
+        touched = "" if rec_step.contact else ", touched nothing"
         shown_before = viz.overlay(
-            before.image, None, arrow=(rec_step.point_px, rec_step.direction_px), text="nudge"
+            before.image,
+            None,
+            arrow=(rec_step.point_px, rec_step.direction_px),
+            text=f"nudge: {why}{touched}",
         )
         shown_after = viz.overlay(after.image, labels, text=caption)
         if step_pictures:
