@@ -53,9 +53,12 @@ def overlay(
     arrow: tuple[ArrayLike, ArrayLike] | None = None,
     arrow_length_px: float = 60.0,
     text: str | None = None,
+    regions: NDArray[np.bool_] | None = None,
+    marks: Sequence[tuple[float, float]] = (),
 ) -> NDArray[np.uint8]:
     """Frame with coloured segments, their outlines, an optional nudge arrow (point,
-    direction) and a caption."""
+    direction) and a caption; ``regions`` (e.g. the unexplored pile) are outlined in
+    yellow and each of ``marks`` (u, v) gets a white ring (e.g. confirmed segments)."""
     out = to_rgb(image).astype(np.float32)
     if labels is not None and labels.max(initial=0) > 0:
         col = labels_to_color(labels).astype(np.float32)
@@ -64,6 +67,13 @@ def overlay(
         edges = cv2.morphologyEx(labels.astype(np.uint16), cv2.MORPH_GRADIENT, np.ones((3, 3))) > 0
         out[edges & fg] = col[edges & fg]
     out8 = np.clip(out, 0, 255).astype(np.uint8)
+    if regions is not None and regions.any():
+        ring = cv2.morphologyEx(regions.astype(np.uint8), cv2.MORPH_GRADIENT, np.ones((3, 3)))
+        out8[ring > 0] = (255, 220, 0)
+    for u, v in marks:
+        centre = (int(round(u)), int(round(v)))
+        cv2.circle(out8, centre, 6, (0, 0, 0), 3, cv2.LINE_AA)
+        cv2.circle(out8, centre, 6, (255, 255, 255), 2, cv2.LINE_AA)
     if arrow is not None:
         p = np.asarray(arrow[0], dtype=np.float64)
         d = np.asarray(arrow[1], dtype=np.float64)

@@ -136,3 +136,14 @@ def test_trial_anatomy_without_a_pile_has_no_nudges() -> None:
     result = NudgeSegResult(empty, _frame(1), None, (), (), (), SegmentHistory(), "pile_not_found")
     a = trial_anatomy(result, _FakeOracle([gt, gt], np.tile(np.eye(4), (2, 1, 1, 1))), _frame(1))
     assert a.nudges == () and [o.cls for o in a.objects] == ["never_moved_outside_pile"]
+
+
+def test_overlay_outlines_regions_in_yellow_and_rings_the_marks() -> None:
+    from nudgeseg import viz
+
+    img = np.full((60, 80), 100, np.uint8)
+    region = np.zeros((60, 80), bool)
+    region[10:30, 10:40] = True
+    out = viz.overlay(img, None, regions=region, marks=[(60.0, 45.0)])
+    assert tuple(out[10, 20]) == (255, 220, 0) and tuple(out[20, 25]) == (100, 100, 100)
+    assert (out[45, 54:67] == 255).all(axis=1).any()  # the white ring crosses row 45

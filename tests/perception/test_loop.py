@@ -597,3 +597,20 @@ def test_a_raised_part_of_the_pile_that_never_moves_is_pushed_from_three_sides()
             (ahead[:, 0] > 140) & (ahead[:, 0] < 190) & (ahead[:, 1] > 100) & (ahead[:, 1] < 150)
         ).any()
     assert res.termination == "budget"
+
+
+def test_the_belief_hook_sees_every_step_after_the_pile_was_found() -> None:
+    seen: list[tuple[int, frozenset[int], int]] = []
+
+    def on_belief(record, belief, unexplored) -> None:  # type: ignore[no-untyped-def]
+        assert all(m.dtype == bool and m.shape == belief.moved.shape for m in unexplored)
+        seen.append((record.index, belief.confirmed(), len(unexplored)))
+
+    res = run_nudgeseg(
+        FakeRobot(n_blobs=3, seed=0),
+        _flow(),
+        config=FAKE_CONFIG,
+        hooks=LoopHooks(on_belief=on_belief),
+    )
+    assert [i for i, _, _ in seen] == list(range(res.n_nudges))
+    assert seen[-1][1], "a verified run ends with confirmed segments"

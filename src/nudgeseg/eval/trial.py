@@ -28,6 +28,7 @@ from nudgeseg.eval.anatomy import (
     nudge_anatomy,
 )
 from nudgeseg.eval.metrics import SegmentationScores, score_segmentation
+from nudgeseg.perception.belief import PileBelief
 from nudgeseg.perception.flow import (
     FLOW_BACKENDS,
     FlowEstimator,
@@ -268,6 +269,8 @@ class PictureRecorder:
     def __init__(self) -> None:
         self.active: tuple[Frame, Frame, FlowResult, PileEstimate] | None = None
         self.steps: list[tuple[StepRecord, Frame, Frame, NDArray[np.uint16]]] = []
+        # per step index: (confirmed segments, union of the unexplored parts of the pile)
+        self.beliefs: dict[int, tuple[frozenset[int], NDArray[np.bool_] | None]] = {}
         self.t_last = time.perf_counter()
 
     def on_active(self, f0: Frame, f1: Frame, flow: FlowResult, pile: PileEstimate) -> None:
@@ -282,6 +285,12 @@ class PictureRecorder:
         labels: NDArray[np.uint16],
     ) -> None:
         self.steps.append((rec, before, after, labels.copy()))
+
+    def on_belief(
+        self, rec: StepRecord, belief: PileBelief, unexplored: tuple[NDArray[np.bool_], ...]
+    ) -> None:
+        union = np.logical_or.reduce(unexplored) if unexplored else None
+        self.beliefs[rec.index] = (belief.confirmed(), union)
 
 
 def run_trial(
@@ -336,7 +345,7 @@ def run_trial(
                     flush=True,
                 )
 
-        hooks = LoopHooks(on_active=rec.on_active, on_step=on_step)
+        hooks = LoopHooks(on_active=rec.on_active, on_step=on_step, on_belief=rec.on_belief)
         result = run_nudgeseg(driven, flow, config=spec.method, seed=spec.seed, hooks=hooks)
         gt = robot.oracle.labels(result.frame.index)
         scores = score_segmentation(result.labels, gt)
@@ -367,6 +376,16 @@ def run_trial(
         return outcome
     finally:
         world.close()
+
+
+def _centroids(labels: NDArray[np.uint16], which: frozenset[int]) -> list[tuple[float, float]]:
+    """(u, v) centroid of each segment of ``labels`` in ``which``."""
+    out = []
+    for k in sorted(which):
+        vs, us = np.nonzero(labels == k)
+        if vs.size:
+            out.append((float(us.mean()), float(vs.mean())))
+    return out
 
 
 def _recording_source(spec: TrialSpec) -> dict[str, Any]:
@@ -454,7 +473,16 @@ def write_steps_and_pictures(
             arrow=(rec_step.point_px, rec_step.direction_px),
             text=f"nudge: {why}{touched}",
         )
-        shown_after = viz.overlay(after.image, labels, text=caption)
+        confirmed, unexplored = rec.beliefs.get(rec_step.index, (frozenset(), None))
+        if confirmed:
+            caption += f", {len(confirmed)} confirmed"
+        shown_after = viz.overlay(
+            after.image,
+            labels,
+            text=caption,
+            regions=unexplored,
+            marks=_centroids(labels, confirmed),
+        )
         if step_pictures:
             io.write_png(
                 out / f"step_{rec_step.index:02d}.png",

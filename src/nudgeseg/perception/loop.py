@@ -456,6 +456,9 @@ class LoopHooks:
     on_step: Callable[[StepRecord, Frame, Frame, FlowResult, NDArray[np.uint16]], None] | None = (
         None
     )
+    # (record, the belief after the step, the unexplored parts of the pile then); only
+    # steps after the active step's pile was found, in the frame of the hypothesis
+    on_belief: Callable[[StepRecord, PileBelief, tuple[NDArray[np.bool_], ...]], None] | None = None
 
 
 @dataclass(frozen=True)
@@ -552,6 +555,8 @@ class _Run:
         p = self._perceive(before, nudge)
         record = self._commit(before, nudge, p, split=split_of(p) if split_of else False)
         self.labels, self.before, self.last = p.refinement.labels, p.after, p
+        if self.hooks.on_belief is not None and self.belief is not None:
+            self.hooks.on_belief(record, self.belief, tuple(self._unexplored()))
         return p, record
 
     def _perceive(self, before: Frame, nudge: _Nudge) -> _Perceived:
