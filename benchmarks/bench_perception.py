@@ -3,9 +3,13 @@
 Runs full rocks trials at 800x600 with the DIS backend on ONE core (OpenCV and BLAS
 limited to one thread) and prints, over all interactive steps, the median time of each
 perception stage (flow + uncertainty, segmentation, policy, propagation) and its share,
-and the wall time of each trial. Goals (issue 3): perception step <= 50 ms, trial <= 20 s.
+the wall time of each trial, the median of ONE full-frame DIS call (the method's DIS
+settings, forward only) on the run's own frame pairs and the step's ratio to it, and the
+peak resident memory of the process. Goals: perception step <= 25 ms (issue 12), trial
+<= 20 s (issue 3).
 
     python benchmarks/bench_perception.py [--seeds 0-2] [--objects rocks] [--robot arm]
+        [--ycb-dir ../shared/data/ycb]
 """
 
 from __future__ import annotations
@@ -17,13 +21,27 @@ for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import argparse  # noqa: E402
+import dataclasses  # noqa: E402
 import platform  # noqa: E402
+import resource  # noqa: E402
 import statistics  # noqa: E402
 import time  # noqa: E402
 
 import cv2  # noqa: E402
 
 from nudgeseg.eval.trial import TrialSpec, run_trial  # noqa: E402
+from nudgeseg.perception.flow import DISConfig, DISFlow  # noqa: E402
+
+
+def _one_dis_call_s(pairs: list[tuple]) -> float:
+    """Median seconds of one forward DIS call (the method's settings) over ``pairs``."""
+    dis = DISFlow(dataclasses.replace(DISConfig(), uncertainty="none"))
+    times = []
+    for a, b in pairs:
+        t = time.perf_counter()
+        dis.estimate_images(a, b)
+        times.append(time.perf_counter() - t)
+    return statistics.median(times)
 
 
 def main() -> None:
@@ -31,6 +49,7 @@ def main() -> None:
     ap.add_argument("--objects", default="rocks")
     ap.add_argument("--robot", default="arm")
     ap.add_argument("--seeds", default="0-2", help="tuning seeds, e.g. 0-2")
+    ap.add_argument("--ycb-dir", default=os.environ.get("NUDGESEG_YCB_DIR"))
     args = ap.parse_args()
     cv2.setNumThreads(1)
     a, b = (int(x) for x in args.seeds.split("-"))
@@ -40,11 +59,14 @@ def main() -> None:
         "policy": [],
         "propagation": [],
     }
-    totals, robot, trials = [], [], []
+    totals, robot, trials, pairs = [], [], [], []
     for seed in range(a, b + 1):
         t = time.perf_counter()
-        out = run_trial(TrialSpec(objects=args.objects, seed=seed, robot=args.robot))
+        spec = TrialSpec(objects=args.objects, seed=seed, robot=args.robot, ycb_dir=args.ycb_dir)
+        out = run_trial(spec)
         trials.append(time.perf_counter() - t)
+        frames = out.result.frames
+        pairs += [(x.image, y.image) for x, y in zip(frames, frames[1:], strict=False)]
         for step in out.result.steps:
             if step.kind == "active":
                 continue
@@ -64,13 +86,20 @@ def main() -> None:
         m = statistics.median(v)
         print(f"  {name:13s} median {1000 * m:6.1f} ms  ({100 * m / med_total:4.1f} % of the step)")
     print(
-        f"perception step median {1000 * med_total:.1f} ms (goal 50 ms); "
+        f"perception step median {1000 * med_total:.1f} ms (goal 25 ms); "
         f"robot/simulator per step median {statistics.median(robot):.2f} s"
     )
     print(
         f"trial wall time: median {statistics.median(trials):.1f} s, "
         f"max {max(trials):.1f} s (goal 20 s)"
     )
+    dis = _one_dis_call_s(pairs)
+    print(
+        f"one full-frame DIS call: median {1000 * dis:.1f} ms over {len(pairs)} of the run's "
+        f"frame pairs; perception step = {med_total / dis:.1f} DIS calls (goal 25 ms)"
+    )
+    rss_mib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux: KiB
+    print(f"peak resident memory of this process (simulator + perception): {rss_mib:.0f} MiB")
 
 
 if __name__ == "__main__":
