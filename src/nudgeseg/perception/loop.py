@@ -79,6 +79,7 @@ from nudgeseg.perception.termination import (
     ConvergenceWindow,
     TerminationConfig,
     lost_area,
+    push_across,
     unexplained_regions,
     verification_incomplete,
     verification_nudge,
@@ -857,15 +858,12 @@ class _Run:
                 tried = []
                 continue
             t0 = time.perf_counter()
-            # An unexplained region is mostly table between objects, so its own centroid
-            # is no target; the push crosses it towards the pile, like N_1 (Eq. (1)).
-            pv, pu = np.nonzero(self.pile)
-            point, direction = verification_nudge(
+            point, direction = push_across(
                 region,
+                self.labels,
+                self.pile,
                 offset_px=offset,
-                avoid=self.labels > 0,
                 not_from=np.array(tried) if tried else None,
-                towards=np.array([pu.mean(), pv.mean()]) if pu.size else None,
             )
             nudge = _Nudge(
                 "verification",
@@ -897,13 +895,12 @@ class _Run:
                 return "budget"
             region = regions[0]
             t0 = time.perf_counter()
-            pv, pu = np.nonzero(self.pile)
-            point, direction = verification_nudge(
+            point, direction = push_across(
                 region,
+                self.labels,
+                self.pile,
                 offset_px=offset,
-                avoid=self.labels > 0,
                 not_from=self.belief.tried_directions(region),
-                towards=np.array([pu.mean(), pv.mean()]) if pu.size else None,
             )
             nudge = _Nudge(
                 "verification",

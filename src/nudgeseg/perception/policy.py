@@ -43,7 +43,7 @@ from scipy import ndimage
 from nudgeseg.perception.belief import PileBelief
 from nudgeseg.perception.checks import MIN_OBJECT_AREA_PX, check_flow, check_labels, check_mask
 from nudgeseg.perception.pile import PileEstimate
-from nudgeseg.perception.termination import verification_nudge
+from nudgeseg.perception.termination import push_across, verification_nudge
 
 __all__ = [
     "NoSegmentError",
@@ -510,13 +510,12 @@ class ExplorePolicy(_ConfiguredPolicy):
         if view.unexplored:
             region = view.unexplored[0]
             pile = view.pile_mask if view.pile_mask is not None else view.pile.hull
-            pv, pu = np.nonzero(pile)
-            point, direction = verification_nudge(
+            point, direction = push_across(
                 region,
+                view.labels,
+                pile,
                 offset_px=offset,
-                avoid=view.labels > 0,
                 not_from=belief.tried_directions(region),
-                towards=np.array([pu.mean(), pv.mean()]) if pu.size else None,
             )
             return NudgeDecision(
                 0, float("nan"), point, direction, "explore_unmoved", distance, region

@@ -39,6 +39,7 @@ __all__ = [
     "TerminationConfig",
     "ConvergenceWindow",
     "verification_nudge",
+    "push_across",
     "unexplained_regions",
     "lost_area",
     "verification_incomplete",
@@ -241,6 +242,32 @@ def verification_nudge(
     point = starts[order[0]]
     direction = centre - point
     return point, direction / np.linalg.norm(direction)
+
+
+def push_across(
+    region: NDArray[np.bool_],
+    labels: NDArray[np.integer],
+    pile: NDArray[np.bool_],
+    *,
+    offset_px: float,
+    not_from: NDArray[np.float64] | None = None,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """A push across a region of the pile that no segment explains, towards the pile.
+
+    Such a region is mostly table between objects, so its own centroid is no target:
+    the push starts outside the region's hull vertex farthest from the pile's centroid
+    and goes towards that centroid, like ``N_1`` (Eq. (1)); a start on a segment is
+    avoided, and ``not_from`` (directions tried already) sends it from another side.
+    See :func:`verification_nudge`.
+    """
+    pv, pu = np.nonzero(pile)
+    return verification_nudge(
+        region,
+        offset_px=offset_px,
+        avoid=np.asarray(labels) > 0,
+        not_from=not_from,
+        towards=np.array([pu.mean(), pv.mean()]) if pu.size else None,
+    )
 
 
 def unexplained_regions(
