@@ -525,8 +525,10 @@ class _Run:
         self.labels: NDArray[np.uint16] = np.zeros((0, 0), np.uint16)
         self.before: Frame | None = None
         self.last: _Perceived | None = None
-        # What the nudges so far showed about the pile (an addition, belief.py).
+        # What the nudges so far showed about the pile (an addition, belief.py), and
+        # its unexplored regions as of the step count they were computed at.
         self.belief: PileBelief | None = None
+        self._unexplored_at: tuple[int, list[NDArray[np.bool_]]] = (-1, [])
 
     @property
     def budget_left(self) -> int:
@@ -707,10 +709,14 @@ class _Run:
         return frozenset(int(k) for k in np.unique(labels) if k > 0 and k not in tied)
 
     def _unexplored(self) -> list[NDArray[np.bool_]]:
-        """The parts of the pile no nudge moved and no segment explains (belief.py)."""
+        """The parts of the pile no nudge moved and no segment explains (belief.py);
+        computed once per step (the belief hook and the next nudge both ask)."""
         if self.belief is None:
             return []
-        return self.belief.unexplored(self.pile, self.labels, config=self.cfg.termination)
+        if self._unexplored_at[0] != len(self.steps):
+            regions = self.belief.unexplored(self.pile, self.labels, config=self.cfg.termination)
+            self._unexplored_at = (len(self.steps), regions)
+        return self._unexplored_at[1]
 
     def _commit(self, before: Frame, nudge: _Nudge, p: _Perceived, *, split: bool) -> StepRecord:
         """Record a perceived step, update the convergence window and call the hook."""
