@@ -162,7 +162,9 @@ class PileBelief:
         return n
 
     def tried_directions(self, region: NDArray[np.bool_]) -> NDArray[np.float64] | None:
-        """(M, 2) directions of the pushes at ``region`` that revealed nothing, or None."""
+        """(M, 2) directions of the pushes that revealed nothing and crossed any part of
+        ``region``, or None. Looser than :meth:`attempts` on purpose: a side already
+        tried for a neighbouring region is no better a side for this one."""
         dirs = [t.direction for t in self.tried if np.any(t.region & region)]
         return np.array(dirs) if dirs else None
 
