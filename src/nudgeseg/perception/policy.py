@@ -299,6 +299,21 @@ def choose_nudge(
     return _DECIDERS[config.kind](stats, labels, config, np.random.default_rng(rng))
 
 
+def _object_sized(
+    flow: NDArray[np.floating],
+    labels: NDArray[np.uint16],
+    valid: NDArray[np.bool_] | None,
+    config: PolicyConfig,
+    min_area_px: int,
+) -> list[ClusterStats]:
+    """Statistics of the segments of at least ``min_area_px`` with enough valid flow."""
+    return [
+        s
+        for s in cluster_statistics(flow, labels, valid=valid, min_flow_px=config.min_flow_px)
+        if s.area >= min_area_px
+    ]
+
+
 def _nudgeable(
     flow: NDArray[np.floating],
     labels: NDArray[np.uint16],
@@ -307,11 +322,7 @@ def _nudgeable(
     min_area_px: int,
 ) -> list[ClusterStats]:
     """Statistics of the segments a policy may nudge; :class:`NoSegmentError` if none."""
-    stats = [
-        s
-        for s in cluster_statistics(flow, labels, valid=valid, min_flow_px=config.min_flow_px)
-        if s.area >= min_area_px
-    ]
+    stats = _object_sized(flow, labels, valid, config, min_area_px)
     if not stats:
         raise NoSegmentError(
             f"labels has no segment of at least {min_area_px} px with "
@@ -521,13 +532,10 @@ class ExplorePolicy(_ConfiguredPolicy):
                 0, float("nan"), point, direction, "explore_unmoved", distance, region
             )
         confirmed = belief.confirmed()
-        stats = [
-            s
-            for s in cluster_statistics(
-                view.flow, view.labels, valid=view.flow_valid, min_flow_px=self.config.min_flow_px
-            )
-            if s.area >= view.min_area_px and s.label not in confirmed
-        ]
+        sized = _object_sized(
+            view.flow, view.labels, view.flow_valid, self.config, view.min_area_px
+        )
+        stats = [s for s in sized if s.label not in confirmed]
         if stats:
             d = _eigen(stats, view.labels, self.config, rng)
             return dataclasses.replace(d, distance_m=distance)
