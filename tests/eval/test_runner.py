@@ -372,6 +372,9 @@ def test_a_killed_run_resumes_with_every_trial_exactly_once(tmp_path: Path) -> N
     }
     assert set(keys) == expected and set(keys.values()) == {1}
     assert all(json.loads(line)["status"] == "ok" for line in after)
+    # Each line says how much memory its worker had needed by then (a simulator and
+    # its renderer alone take more than 100 MiB).
+    assert all(100 < json.loads(line)["peak_rss_mib"] < 24 * 1024 for line in after)
 
 
 # ------------------------------------------------------------------------------ Ray

@@ -242,3 +242,40 @@ def test_a_move_confirms_only_a_stable_mask_of_the_pushed_or_an_independent_segm
         independent=frozenset({3}),
     )
     assert b.confirmations == {1: 2, 2: 0, 3: 1}
+
+
+def test_a_belief_cropped_and_pasted_back_changes_only_inside_the_crop() -> None:
+    raised = _box(30, 70, 30, 80) | _box(90, 130, 150, 200)
+    b = PileBelief.empty((H, W), raised=raised)
+    b.moved |= _box(10, 20, 10, 20)  # outside the crop: must stay
+    b.record_attempt(_box(90, 130, 150, 200), np.array([1.0, 0.0]), np.zeros((H, W), bool))
+    b.confirmations = {1: 1}
+    box = (slice(25, 150), slice(25, 230))
+    part = b.crop(box)
+    assert part.moved.shape == (125, 205) and part.tried[0].region.shape == (125, 205)
+    # One step's worth of news, on the crop: a segment moved, the retry grew.
+    part.moved[10:20, 10:20] = True
+    part.confirmations, part.retry_factor = {1: 2, 2: 0}, 2.0
+    b.paste(part, box)
+    assert b.moved[10:20, 10:20].all() and b.moved[35:45, 35:45].all()
+    assert b.moved.sum() == 200
+    np.testing.assert_array_equal(b.tried[0].region, _box(90, 130, 150, 200))
+    np.testing.assert_array_equal(b.raised, raised)
+    assert b.confirmations == {1: 2, 2: 0} and b.retry_factor == 2.0
+
+
+def test_unexplored_regions_reach_the_edge_of_the_frame() -> None:
+    """Worked out on the candidates' box, the regions are those of the whole frame,
+    also where the pile touches the image border."""
+    pile = _box(0, 140, 0, 220)
+    raised = _box(0, 60, 0, 90) | _box(90, 140, 150, 220)
+    labels = np.zeros((H, W), np.uint16)
+    labels[20:50, 60:90] = 1
+    b = PileBelief.empty((H, W), raised=raised)
+    regions = b.unexplored(pile, labels, config=SMALL)
+    from nudgeseg.perception.termination import unexplained_regions
+
+    whole = unexplained_regions(pile & raised, labels, config=SMALL)
+    assert len(regions) == len(whole) == 2
+    for r, w in zip(regions, whole, strict=True):
+        np.testing.assert_array_equal(r, w)

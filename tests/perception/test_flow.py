@@ -22,6 +22,7 @@ from nudgeseg.perception.flow import (
     FlowEstimator,
     FlowResult,
     OracleFlow,
+    estimate_crop,
     forward_backward_error,
     make_flow_estimator,
     warp_by_flow,
@@ -232,3 +233,30 @@ def test_checks_name_argument_and_value() -> None:
     with pytest.raises(ValueError, match=r"a \(3, 3\), b \(3, 4\)"):
         check_same_shape(a=np.zeros((3, 3)), b=np.zeros((3, 4, 2)))
     assert check_same_shape(a=np.zeros((3, 4)), b=np.zeros((3, 4, 2))) == (3, 4)
+
+
+def test_the_flow_of_a_crop_is_computed_on_the_crop_only() -> None:
+    """The image backends run on the crop (their flow is the crop's own); an estimator
+    without ``estimate_crop`` is cropped after a full-frame call."""
+    a, b, disc = moving_disc(shift=(5, 2))
+    box = (slice(40, 200), slice(60, 260))
+    dis = DISFlow()
+    crop = estimate_crop(dis, frame(a, 0), frame(b, 1), box)
+    own = dis.estimate_images(np.ascontiguousarray(a[box]), np.ascontiguousarray(b[box]))
+    assert crop.flow.shape == (160, 200, 2) and crop.uncertainty.shape == (160, 200)
+    np.testing.assert_array_equal(crop.flow, own.flow)
+    inner = disc[box] & (cv2.erode(disc[box].astype(np.uint8), np.ones((15, 15))) > 0)
+    np.testing.assert_allclose(np.median(crop.flow[inner], axis=0), (5, 2), atol=0.3)
+
+    class FullOnly:
+        name = "full-only"
+
+        def estimate(self, reference: Frame, moving: Frame) -> FlowResult:
+            return dis.estimate(reference, moving)
+
+    full = dis.estimate(frame(a, 0), frame(b, 1))
+    cropped = estimate_crop(FullOnly(), frame(a, 0), frame(b, 1), box)
+    np.testing.assert_array_equal(cropped.flow, full.flow[box])
+    np.testing.assert_array_equal(cropped.uncertainty, full.uncertainty[box])
+    whole = estimate_crop(FullOnly(), frame(a, 0), frame(b, 1), None)
+    assert whole.flow.shape == (H, W, 2)

@@ -159,18 +159,22 @@ def lab(*masks: np.ndarray) -> np.ndarray:
 
 
 class _Scripted:
-    """A motion segmenter that returns scripted label images, one per nudge."""
+    """A motion segmenter that returns scripted label images, one per nudge.
+
+    The scripts are whole frames, so the loops that use it work on the whole frame
+    (``roi_margin_px=None``, as in ``SCRIPTED``).
+    """
 
     name = "scripted"
 
     def __init__(self, script) -> None:  # type: ignore[no-untyped-def]
         self.script = script  # callable: call number (1, 2, ...) -> labels
         self.calls = 0
-        self.rois: list[object] = []
+        self.inputs: list[tuple[np.ndarray, np.ndarray]] = []  # (before, flow) per call
 
     def segment(self, before, after, flow, *, valid=None, roi=None) -> MotionSegmentation:  # type: ignore[no-untyped-def]
         self.calls += 1
-        self.rois.append(roi)
+        self.inputs.append((before, flow))
         labels = self.script(self.calls)
         return MotionSegmentation(labels, labels > 0, np.zeros_like(flow), np.eye(3))
 
@@ -190,6 +194,7 @@ def test_a_split_on_verification_sends_the_loop_back_to_nudging() -> None:
         FAKE_CONFIG,
         termination=TerminationConfig(n_compare=1, explore_unexplained=False),
         masks=dataclasses.replace(FAKE_CONFIG.masks, smooth_radius_px=0),
+        roi_margin_px=None,
     ).without(*WITHOUT_BELIEF)
     res = run_nudgeseg(
         FakeRobot(n_blobs=2, seed=0), _ZeroFlow(), config=config, segmenter=segmenter
@@ -227,7 +232,9 @@ def test_single_large_nudge_ablation_makes_one_nudge() -> None:
 
 
 def test_without_verification_the_loop_stops_at_convergence() -> None:
-    config = dataclasses.replace(FAKE_CONFIG, verification=False)
+    # The paper's stopping rule; the exploring policy may also stop when it has nothing
+    # left to learn, before the convergence window is full.
+    config = dataclasses.replace(FAKE_CONFIG, verification=False).without(*WITHOUT_BELIEF)
     res = run_nudgeseg(FakeRobot(n_blobs=3, seed=0), _flow(), config=config)
     assert res.termination == "converged"
     assert all(s.kind != "verification" for s in res.steps)
@@ -278,6 +285,7 @@ def test_verification_nudges_the_unexplained_pile_and_resumes_on_a_new_object() 
         FAKE_CONFIG,
         termination=TerminationConfig(n_compare=1, unexplained_attempts=1),
         masks=dataclasses.replace(FAKE_CONFIG.masks, smooth_radius_px=0),
+        roi_margin_px=None,
     ).without(*WITHOUT_BELIEF)
     res = run_nudgeseg(
         FakeRobot(n_blobs=2, seed=0), _ZeroFlow(), config=config, segmenter=segmenter
@@ -340,6 +348,7 @@ SCRIPTED = dataclasses.replace(
     FAKE_CONFIG,
     termination=TerminationConfig(n_compare=1, explore_unexplained=False),
     masks=dataclasses.replace(FAKE_CONFIG.masks, smooth_radius_px=0),
+    roi_margin_px=None,  # the scripts are whole frames
 )
 
 
@@ -371,19 +380,35 @@ def test_flow_above_the_uncertainty_bound_is_not_clustered() -> None:
             np.testing.assert_array_equal(v, rho <= bound)
 
 
-def test_the_segmenter_gets_the_pile_and_segments_grown_by_the_roi_margin() -> None:
-    a = _square(80, 120)
-    segmenter = _Scripted(lambda n: lab(a))
+def test_a_step_works_on_the_pile_and_segments_grown_by_the_roi_margin() -> None:
+    """The segmenter gets the crop of the frames and of the flow around the pile, and
+    what it finds there lands at the crop's place in the whole frame."""
+    a = _square(80, 120)  # rows and cols 80:120
+    segmenter = _Scripted(lambda n: np.zeros((240, 320), np.uint16))
+    robot = FakeRobot(n_blobs=2, seed=0)
     config = dataclasses.replace(SCRIPTED, max_nudges=2, roi_margin_px=10)
-    run_nudgeseg(FakeRobot(n_blobs=2, seed=0), _ZeroFlow(), config=config, segmenter=segmenter)
+
+    def script(n: int) -> np.ndarray:
+        # The crop of the whole-frame script that the segmenter was handed.
+        h, w = segmenter.inputs[-1][0].shape
+        return lab(a)[50 : 50 + h, 90 : 90 + w]
+
+    segmenter.script = script
+    befores: list[np.ndarray] = []
+    hooks = LoopHooks(on_step=lambda rec, before, after, flow, labels: befores.append(before.image))
+    res = run_nudgeseg(robot, _ZeroFlow(), config=config, segmenter=segmenter, hooks=hooks)
     # The pile is the square 60:180 x 100:220 (hull of the rho ring), a lies inside it.
-    rows, cols = segmenter.rois[0]  # type: ignore[misc]
-    assert (rows.start, cols.start) == (50, 90)
-    assert abs(rows.stop - 190) <= 2 and abs(cols.stop - 230) <= 2
+    for before, flow in segmenter.inputs:
+        h, w = before.shape
+        assert abs(h - 140) <= 2 and abs(w - 140) <= 2
+        assert flow.shape == (h, w, 2)
+    np.testing.assert_array_equal(segmenter.inputs[0][0], befores[0][50 : 50 + h, 90 : 90 + w])
+    assert (res.hypotheses[0] > 0).sum() == a.sum()
+    assert (res.hypotheses[0] > 0)[a].all()
     segmenter = _Scripted(lambda n: lab(a))
     config = dataclasses.replace(config, roi_margin_px=None)
     run_nudgeseg(FakeRobot(n_blobs=2, seed=0), _ZeroFlow(), config=config, segmenter=segmenter)
-    assert segmenter.rois == [None, None]
+    assert [before.shape for before, _ in segmenter.inputs] == [(240, 320), (240, 320)]
 
 
 def test_lost_flow_on_verification_sends_the_loop_back_to_nudging() -> None:

@@ -14,6 +14,7 @@ from nudgeseg.perception.masks import (
     Refinement,
     SegmentEvent,
     SegmentHistory,
+    forward_map,
     iou_matrix,
     mean_iou,
     merge_by_motion,
@@ -21,6 +22,7 @@ from nudgeseg.perception.masks import (
     relabel_sequential,
     warp_flow,
     warp_labels,
+    warp_mask,
 )
 
 H, W = 100, 140
@@ -100,6 +102,30 @@ def test_warp_labels_fills_splatting_holes_of_a_stretching_flow() -> None:
     # Closing fills them, except in the outermost rows (a radius-1 disk is a cross).
     assert (filled[31:59, 37:73] == 1).all(), "closing fills them"
     assert _iou(filled == 1, expected) > 0.95
+
+
+def test_a_forward_map_warps_as_the_flow_it_was_made_from() -> None:
+    """One map per step serves every warp: the same labels and masks as the flow
+    itself, collisions included, and the closing of splat holes."""
+    rng = np.random.default_rng(3)
+    flow = rng.normal(0.0, 0.6, (H, W, 2)).astype(np.float32)
+    flow[20:60, 30:80] += (6.3, -2.4)  # one body slides over the other
+    lab = _labels(_box(20, 60, 30, 80), _box(40, 90, 80, 120))
+    fmap = forward_map(flow)
+    for close in (0, 1, 2):
+        by_flow = warp_labels(lab, flow, close_radius_px=close)
+        np.testing.assert_array_equal(warp_labels(lab, fmap, close_radius_px=close), by_flow)
+        np.testing.assert_array_equal(
+            warp_mask(lab == 2, fmap, close_radius_px=close),
+            warp_mask(lab == 2, flow, close_radius_px=close),
+        )
+    # Where both land, the faster body wins, as it did without the map.
+    both = warp_mask(lab == 1, fmap, close_radius_px=0) & warp_mask(
+        lab == 2, fmap, close_radius_px=0
+    )
+    assert both.sum() > 30 and (warp_labels(lab, fmap, close_radius_px=0)[both] == 1).all()
+    with pytest.raises(ValueError, match=r"forward map has shape \(100, 140\)"):
+        warp_labels(lab[:50], fmap)
 
 
 def test_warp_flow_puts_each_vector_where_it_points() -> None:

@@ -107,6 +107,23 @@ def test_convergence_compares_with_the_hypothesis_n_steps_back_carried_forward()
         ConvergenceWindow(0)
 
 
+def test_the_window_carried_by_a_crop_moves_the_crop_and_keeps_its_records() -> None:
+    a = np.zeros((H, W), np.uint16)
+    a[20:60, 20:60] = 1
+    a[90:110, 150:190] = 2  # outside the crop
+    window = ConvergenceWindow(1)
+    window.push(a)
+    box = (slice(0, 80), slice(0, 120))
+    shift = np.zeros((80, 120, 2), np.float32)
+    shift[..., 0] = 10.0
+    window.carry(shift, box=box)
+    (moved,) = window.hypotheses
+    assert moved[20:60, 30:70].all() and not moved[20:60, 20:30].any()
+    np.testing.assert_array_equal(moved[80:], a[80:])
+    assert a[20:60, 20:30].all()  # the pushed hypothesis itself is not changed
+    assert window.push(moved) == pytest.approx(0.0, abs=1e-9)
+
+
 def test_lost_flow_counts_only_solid_areas_away_from_the_segments() -> None:
     labels = np.zeros((H, W), np.uint16)
     labels[20:60, 20:60] = 1

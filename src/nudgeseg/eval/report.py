@@ -512,12 +512,28 @@ def table_timing(res: _Results) -> Table:
             if r["method"] == m and r.get("seconds") is not None
         ]
         st = mean_ci(secs)
-        rows.append([m, str(len(secs)), st.format(digits=1), f"{sum(secs) / 60:.1f}"])
+        rss = [
+            float(r["peak_rss_mib"])
+            for r in res.rows
+            if r["method"] == m and r.get("peak_rss_mib") is not None
+        ]
+        peak = f"{max(rss):.0f}" if rss else "-"
+        rows.append([m, str(len(secs)), st.format(digits=1), f"{sum(secs) / 60:.1f}", peak])
     return Table(
         "Time per trial",
-        ["Method", "trials", "seconds per trial", "total minutes (summed over workers)"],
+        [
+            "Method",
+            "trials",
+            "seconds per trial",
+            "total minutes (summed over workers)",
+            "peak worker memory, MiB",
+        ],
         rows,
-        ["Passive methods: time to segment and score the frames, not the interaction."],
+        [
+            "Passive methods: time to segment and score the frames, not the interaction.",
+            "Peak worker memory: the largest resident memory a worker process had reached "
+            "when it finished one of the method's trials.",
+        ],
     )
 
 

@@ -63,6 +63,7 @@ import fcntl
 import hashlib
 import json
 import os
+import resource
 import shutil
 import signal
 import socket
@@ -326,7 +327,14 @@ def _row(job: Job, method: str) -> dict[str, Any]:
         "host": socket.gethostname(),
         "pid": os.getpid(),
         "settings_hash": settings_hash(job.settings),
+        # The worker's peak resident memory so far (simulator, renderer, perception).
+        "peak_rss_mib": round(_peak_rss_mib(), 1),
     }
+
+
+def _peak_rss_mib() -> float:
+    """Peak resident memory of this process, MiB (``ru_maxrss`` is KiB on Linux)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
 def _ok_row(job: Job, method: str, run: MethodRun) -> dict[str, Any]:

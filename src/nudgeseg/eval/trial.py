@@ -33,6 +33,7 @@ from nudgeseg.perception.flow import (
     FLOW_BACKENDS,
     FlowEstimator,
     FlowResult,
+    estimate_crop,
     make_flow_estimator,
 )
 from nudgeseg.perception.loop import (
@@ -42,6 +43,7 @@ from nudgeseg.perception.loop import (
     StepRecord,
     run_nudgeseg,
 )
+from nudgeseg.perception.morphology import Box
 from nudgeseg.perception.noise import perturb_flow
 from nudgeseg.perception.pile import PileEstimate
 from nudgeseg.robot.interface import Frame, Robot
@@ -66,7 +68,13 @@ class NoisyFlow:
 
     def estimate(self, reference: Frame, moving: Frame) -> FlowResult:
         """The base flow with uniform magnitude and angle noise."""
-        r = self.base.estimate(reference, moving)
+        return self._perturb(self.base.estimate(reference, moving))
+
+    def estimate_crop(self, reference: Frame, moving: Frame, box: Box) -> FlowResult:
+        """The base flow of the crop ``box`` with the same noise."""
+        return self._perturb(estimate_crop(self.base, reference, moving, box))
+
+    def _perturb(self, r: FlowResult) -> FlowResult:
         noisy = perturb_flow(
             r.flow, eps_magnitude_pct=self.eps_m, eps_angle_deg=self.eps_a, seed=self._rng
         )

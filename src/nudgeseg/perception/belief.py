@@ -32,8 +32,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from nudgeseg.perception.masks import SegmentEvent, iou_matrix, warp_mask
-from nudgeseg.perception.morphology import near_segments
+from nudgeseg.perception.masks import ForwardMap, SegmentEvent, iou_matrix, warp_mask
+from nudgeseg.perception.morphology import Box, bounding_box, near_segments, uncrop
 from nudgeseg.perception.termination import TerminationConfig, unexplained_regions
 
 __all__ = ["BeliefConfig", "PileBelief"]
@@ -143,12 +143,20 @@ class PileBelief:
         less the regions tried ``max_region_attempts`` times (see
         :func:`~nudgeseg.perception.termination.unexplained_regions` for the shape
         rules)."""
+        config = config if config is not None else TerminationConfig()
         candidates = pile & ~self.moved
         if self.raised is not None:
             candidates &= self.raised
-        regions = unexplained_regions(
-            candidates, labels, config=config if config is not None else TerminationConfig()
-        )
+        # Worked out on the candidates' box, grown by more than the segments' gap and
+        # the opening reach: the same regions as on the whole frame, at a fraction of it.
+        reach = config.unexplained_gap_px + config.unexplained_open_radius_px + 2
+        box = bounding_box(candidates, margin_px=reach)
+        if box is None:
+            return []
+        regions = [
+            uncrop(r, box, pile.shape)
+            for r in unexplained_regions(candidates[box], labels[box], config=config)
+        ]
         return [r for r in regions if self.attempts(r) < self.config.max_region_attempts]
 
     def attempts(self, region: NDArray[np.bool_]) -> int:
@@ -168,10 +176,37 @@ class PileBelief:
         dirs = [t.direction for t in self.tried if np.any(t.region & region)]
         return np.array(dirs) if dirs else None
 
+    def crop(self, box: Box) -> PileBelief:
+        """The belief inside ``box``, for a step that works on that crop; its masks are
+        copies, and :meth:`paste` puts the crop's updated belief back."""
+        return PileBelief(
+            self.config,
+            self.moved[box].copy(),
+            [_Tried(t.region[box].copy(), t.direction) for t in self.tried],
+            dict(self.confirmations),
+            self.retry_factor,
+            None if self.raised is None else self.raised[box].copy(),
+        )
+
+    def paste(self, part: PileBelief, box: Box) -> None:
+        """Take over ``part``, the belief of the crop ``box`` after a step (:meth:`crop`);
+        outside the crop the masks stay as they were (no step changes them there)."""
+        self.moved[box] = part.moved
+        if self.raised is not None and part.raised is not None:
+            self.raised[box] = part.raised
+        tried = []
+        for t in part.tried:
+            region = np.zeros_like(self.moved)
+            region[box] = t.region
+            tried.append(_Tried(region, t.direction))
+        self.tried = tried
+        self.confirmations, self.retry_factor = part.confirmations, part.retry_factor
+
     # ------------------------------------------------------------------ updates
 
-    def carry(self, flow: NDArray[np.float32], *, close_radius_px: int) -> None:
-        """Warp every mask of the belief by a nudge's flow (before -> after)."""
+    def carry(self, flow: NDArray[np.float32] | ForwardMap, *, close_radius_px: int) -> None:
+        """Warp every mask of the belief by a nudge's flow (before -> after), or its
+        :class:`~nudgeseg.perception.masks.ForwardMap`."""
         self.moved = warp_mask(self.moved, flow, close_radius_px=close_radius_px)
         if self.raised is not None:
             self.raised = warp_mask(self.raised, flow, close_radius_px=close_radius_px)

@@ -26,7 +26,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from nudgeseg.perception.checks import check_flow, check_image, check_mask
-from nudgeseg.perception.morphology import disk
+from nudgeseg.perception.morphology import Box, disk
 from nudgeseg.robot.interface import Frame
 
 __all__ = [
@@ -39,6 +39,7 @@ __all__ = [
     "FlowLookup",
     "FLOW_BACKENDS",
     "make_flow_estimator",
+    "estimate_crop",
     "warp_by_flow",
     "forward_backward_error",
 ]
@@ -57,13 +58,38 @@ class FlowResult:
 
 @runtime_checkable
 class FlowEstimator(Protocol):
-    """Anything that turns two frames into a :class:`FlowResult`."""
+    """Anything that turns two frames into a :class:`FlowResult`.
+
+    An estimator may also offer ``estimate_crop(reference, moving, box) -> FlowResult``:
+    the flow and rho of the crop ``box`` of both frames only, ``(h, w, 2)`` and
+    ``(h, w)`` for the crop's ``(h, w)``. The loop's interactive steps need the flow
+    only around the pile (:func:`estimate_crop`) and use it where it exists; without it
+    they crop the full-frame :meth:`estimate`.
+    """
 
     name: str
 
     def estimate(self, reference: Frame, moving: Frame) -> FlowResult:
         """Flow from ``reference`` (frame i) to ``moving`` (frame j) and its rho."""
         ...
+
+
+def estimate_crop(
+    estimator: FlowEstimator, reference: Frame, moving: Frame, box: Box | None
+) -> FlowResult:
+    """The flow ``reference -> moving`` and its rho on the crop ``box`` of both frames.
+
+    Uses the estimator's own ``estimate_crop`` where it has one (the image backends
+    run on the crop, which costs in proportion to its area), otherwise crops the
+    full-frame :meth:`FlowEstimator.estimate`. ``box`` None is the whole frame.
+    """
+    if box is None:
+        return estimator.estimate(reference, moving)
+    crop = getattr(estimator, "estimate_crop", None)
+    if crop is not None:
+        return crop(reference, moving, box)  # type: ignore[no-any-return]
+    full = estimator.estimate(reference, moving)
+    return FlowResult(flow=full.flow[box], uncertainty=full.uncertainty[box])
 
 
 @functools.lru_cache(maxsize=4)
@@ -168,6 +194,7 @@ class DISConfig:
     rho_blur_sigma: float = 1.0  # Gaussian sigma smoothing rho against speckle, pixels (0 = off)
     finest_scale: int | None = 1  # finest pyramid level solved (0 = full res, None = preset's)
     variational_iterations: int | None = None  # variational refinement iterations (None = preset's)
+    patch_stride: int | None = None  # pixels between patch centres (None = preset's, 4)
 
     def __post_init__(self) -> None:
         if self.preset not in _PRESETS:
@@ -181,6 +208,8 @@ class DISConfig:
             raise ValueError(f"rho_blur_sigma must be >= 0, got {self.rho_blur_sigma}")
         if self.finest_scale is not None and self.finest_scale < 0:
             raise ValueError(f"finest_scale must be >= 0 or None, got {self.finest_scale}")
+        if self.patch_stride is not None and self.patch_stride < 1:
+            raise ValueError(f"patch_stride must be >= 1 or None, got {self.patch_stride}")
         if self.variational_iterations is not None and self.variational_iterations < 0:
             raise ValueError(
                 f"variational_iterations must be >= 0 or None, got {self.variational_iterations}"
@@ -206,6 +235,13 @@ class ImageFlowEstimator:
         :class:`FlowResult` with flow (H, W, 2) float32 pixels and rho (H, W) float32.
         """
         return self.estimate_images(reference.image, moving.image)
+
+    def estimate_crop(self, reference: Frame, moving: Frame, box: Box) -> FlowResult:
+        """Flow and rho of the crop ``box`` of both images: the backend sees only the
+        crop, so the flow there can differ from the full frame's near the crop's edge."""
+        return self.estimate_images(
+            np.ascontiguousarray(reference.image[box]), np.ascontiguousarray(moving.image[box])
+        )
 
     def estimate_images(
         self, reference_image: NDArray[np.uint8], moving_image: NDArray[np.uint8]
@@ -248,6 +284,8 @@ class DISFlow(ImageFlowEstimator):
             self._dis.setFinestScale(int(config.finest_scale))
         if config.variational_iterations is not None:
             self._dis.setVariationalRefinementIterations(int(config.variational_iterations))
+        if config.patch_stride is not None:
+            self._dis.setPatchStride(int(config.patch_stride))
 
     def _calc(self, i0: NDArray[np.uint8], i1: NDArray[np.uint8]) -> NDArray[np.float32]:
         # None, not an output array: DIS takes a same-sized flow array as its initial

@@ -31,6 +31,13 @@ that flow before they are merged. The active step's flow is computed from the mo
 view back to the first view, so that ``ρ``, the pile and ``N_1`` are in the coordinates
 of the view the robot nudges from.
 
+Crops. With the ``roi`` addition every interactive step works on the crop of the frames
+around the pile and the segments (:meth:`_Run._box`): the flow and its rho are
+computed there only (:func:`~nudgeseg.perception.flow.estimate_crop`), and the motion
+segmentation, propagation, Algorithm 1 and the belief see crop-sized arrays; the
+hypothesis and the run's masks are kept in the whole frame, and outside the crop they
+do not change. The active step works on the whole frame, where the pile is looked for.
+
 The loop draws and writes nothing; :class:`LoopHooks` hands every intermediate to the
 caller.
 """
@@ -50,12 +57,14 @@ from nudgeseg.geometry import pixel_rays
 from nudgeseg.perception.belief import BeliefConfig, PileBelief
 from nudgeseg.perception.checks import MIN_OBJECT_AREA_PX
 from nudgeseg.perception.cluster import ClusterConfig, MotionSegmentation
-from nudgeseg.perception.flow import FlowEstimator, FlowResult
+from nudgeseg.perception.flow import FlowEstimator, FlowResult, estimate_crop
 from nudgeseg.perception.masks import (
+    ForwardMap,
     MaskConfig,
     MotionEvidence,
     Refinement,
     SegmentHistory,
+    forward_map,
     merge_by_motion,
     refine_hypothesis,
     regularize,
@@ -64,7 +73,7 @@ from nudgeseg.perception.masks import (
     warp_labels,
     warp_mask,
 )
-from nudgeseg.perception.morphology import Box, bounding_box, near_segments
+from nudgeseg.perception.morphology import Box, bounding_box, near_segments, uncrop
 from nudgeseg.perception.pile import (
     PileConfig,
     PileEstimate,
@@ -137,9 +146,17 @@ class NudgeSegConfig:
     # an object the flow fails and its round trip misses by many pixels: without this
     # bound those pixels become ragged clusters that stay as spurious segments.
     max_flow_uncertainty: float | None = 2.0
-    # Addition (None = off): motion is looked for within this margin of the pile and
-    # the segments, pixels; nothing else on the table can move. It saves time, and
-    # keeps flow errors far from the pile out of the hypothesis.
+    # Addition (None = off): every interactive step works on the crop of the frames
+    # around the pile and the segments, grown by this margin, pixels: the flow and rho,
+    # the motion clusters, propagation and Algorithm 1, the belief (issue 12). Nothing
+    # else on the table can move; the margin covers the motion of a nudge (5-20 px)
+    # and holds the table that the segmenter's table homography is fitted on. A step
+    # costs about what its crop's area does (30 % of the frame on rocks, 60 % on YCB),
+    # and flow errors far from the pile stay out of the hypothesis. DIS on a crop is a
+    # little less accurate than on the whole frame (end-point error on the moving
+    # pixels of rocks tuning steps 2.8 px against 2.5 px, the same on YCB); on tuning
+    # seeds 0-29 the mean IoU with 64 px was within 0.015 of the whole-frame flow on
+    # rocks, grassmoss and ycb, with 32 px 0.012-0.024 below it.
     roi_margin_px: int | None = 64
     # Margin around the segments and clusters within which a nudge's object motion is
     # carried to the next frame, pixels. The segments of the next frame are these
@@ -314,7 +331,7 @@ ADDITIONS: dict[str, Addition] = _additions(
         "II-B",
         "roi_margin_px",
         None,
-        "motion is looked for near the pile and the segments only",
+        "each interactive step works on a crop around the pile and the segments",
     ),
     Addition(
         "moved-with",
@@ -482,10 +499,11 @@ class _Perceived:
     """What one nudge produced: the new frame, its flow, clusters and refined hypothesis."""
 
     after: Frame
-    flow: FlowResult
-    motion: MotionSegmentation
-    refinement: Refinement
-    policy_flow: NDArray[np.float32]  # residual flow warped onto the after grid
+    flow: FlowResult  # of the crop `box` only
+    box: Box  # the crop the step worked on (slices of the whole frame)
+    motion: MotionSegmentation  # of the crop `box`
+    refinement: Refinement  # in the whole frame
+    policy_flow: NDArray[np.float32]  # residual flow warped onto the after grid (whole)
     policy_valid: NDArray[np.bool_]  # where a flow vector arrived on the after grid
     contact: bool
     pushed_m: float  # reported push length after first contact, metres
@@ -563,36 +581,56 @@ class _Run:
         return p, record
 
     def _perceive(self, before: Frame, nudge: _Nudge) -> _Perceived:
-        """Nudge, then flow, motion clusters, propagation and Algorithm 1."""
-        cfg, labels = self.cfg, self.labels
+        """Nudge, then flow, motion clusters, propagation and Algorithm 1, all on the
+        step's crop (:meth:`_box`); the new hypothesis comes back in the whole frame."""
+        cfg = self.cfg
         t0 = time.perf_counter()
         report = self.robot.nudge(nudge.point, nudge.direction, nudge.distance_m)
         after = report.frame
         t1 = time.perf_counter()
-        fr = self.flow.estimate(before, after)
+        box = self._box()
+        crop: Box = box if box is not None else (slice(None), slice(None))
+        fr = estimate_crop(self.flow, before, after, box)
         t2 = time.perf_counter()
         bound = cfg.max_flow_uncertainty
         valid = None if bound is None else fr.uncertainty <= bound
         motion = self.segmenter.segment(
-            before.image, after.image, fr.flow, valid=valid, roi=self._roi()
+            np.ascontiguousarray(before.image[crop]),
+            np.ascontiguousarray(after.image[crop]),
+            fr.flow,
+            valid=valid,
         )
         t3 = time.perf_counter()
+        labels, pile = self.labels[crop], self.pile[crop]
+        # Every mask of the step moves by the same flow: round it once.
+        fmap = forward_map(fr.flow)
         refinement, motion_j, motion_valid, clusters, propagated = self._propagate(
-            fr.flow, motion, valid
+            labels, fmap, motion, valid
         )
         lost, lost_mask = 0, None
         if valid is not None:
-            lost_mask = self.pile & ~valid
+            lost_mask = pile & ~valid
             lost = lost_area(
                 lost_mask,
                 labels,
                 motion.labels,
                 margin_px=cfg.termination.lost_margin_px,
             )
-        self._carry(fr.flow, refinement)
+        self._carry(fmap, refinement, crop)
         self._believe(
-            nudge, fr.flow, clusters, propagated, refinement, bool(report.contact), lost_mask, lost
+            nudge,
+            fmap,
+            clusters,
+            propagated,
+            refinement,
+            bool(report.contact),
+            lost_mask,
+            lost,
+            crop,
         )
+        shape = self.labels.shape
+        whole = Refinement(uncrop(refinement.labels, crop, shape), refinement.events)
+        policy_flow, policy_valid = uncrop(motion_j, crop, shape), uncrop(motion_valid, crop, shape)
         t4 = time.perf_counter()
         timings = StepTimings(
             flow_s=t2 - t1, segmentation_s=t3 - t2, propagation_s=t4 - t3, robot_s=t1 - t0
@@ -600,19 +638,23 @@ class _Run:
         return _Perceived(
             after,
             fr,
+            crop,
             motion,
-            refinement,
-            motion_j,
-            motion_valid,
+            whole,
+            policy_flow,
+            policy_valid,
             bool(report.contact),
             float(report.pushed_m),
             timings,
             lost,
         )
 
-    def _roi(self) -> Box | None:
-        """Where a nudge can have moved something: the pile and the segments, grown by
-        ``roi_margin_px`` (enough table for the homography of a moving camera)."""
+    def _box(self) -> Box | None:
+        """The crop a step works on: where a nudge can have moved something, the pile
+        and the segments, grown by ``roi_margin_px`` (the motion of a nudge, and enough
+        table around the pile for the segmenter's table homography); None (the whole
+        frame) with the ``roi`` addition off. Outside it nothing is computed and no mask
+        of the run changes: none reaches there (all lie in the pile)."""
         margin = self.cfg.roi_margin_px
         if margin is None:
             return None
@@ -620,16 +662,18 @@ class _Run:
 
     def _propagate(
         self,
-        flow: NDArray[np.float32],
+        labels: NDArray[np.uint16],
+        flow: ForwardMap,
         motion: MotionSegmentation,
         valid: NDArray[np.bool_] | None,
     ) -> tuple[
         Refinement, NDArray[np.float32], NDArray[np.bool_], NDArray[np.uint16], NDArray[np.uint16]
     ]:
-        """Warp ``H_i`` and the clusters to the after grid, then Algorithm 1 and the
-        additions after it (regularisation, merging by motion evidence); also returns
-        the warped clusters and the warped ``H_i`` (``Ĥ_j``)."""
-        cfg, labels = self.cfg, self.labels
+        """Warp ``H_i`` (``labels``) and the clusters to the after grid by the nudge's
+        flow (its ``ForwardMap``), then Algorithm 1 and the additions after it
+        (regularisation, merging by motion evidence); also returns the warped clusters
+        and the warped ``H_i`` (``Ĥ_j``)."""
+        cfg = self.cfg
         close = cfg.masks.close_radius_px
         # The previous hypothesis and this nudge's clusters and object motion live on the
         # before grid; the hypothesis of this step lives on the after grid, so all three
@@ -663,33 +707,45 @@ class _Run:
         )
         return refinement, motion_j, motion_valid, clusters, propagated
 
-    def _carry(self, flow: NDArray[np.float32], refinement: Refinement) -> None:
-        """Carry the run's other masks (window, pile, regions) to the after grid."""
+    def _carry(self, flow: ForwardMap, refinement: Refinement, box: Box) -> None:
+        """Carry the run's other masks (window, pile, regions) to the after grid; ``flow``
+        and ``refinement`` are of the crop ``box``, outside which the masks stay."""
         close = self.cfg.masks.close_radius_px
-        self.window.carry(flow, close_radius_px=close)
-        self.pile = warp_mask(self.pile, flow, close_radius_px=close) | (refinement.labels > 0)
-        self.regions = [warp_mask(m, flow, close_radius_px=close) for m in self.regions]
+        self.window.carry(flow, close_radius_px=close, box=box)
+        self.pile = self.pile.copy()
+        self.pile[box] = warp_mask(self.pile[box], flow, close_radius_px=close) | (
+            refinement.labels > 0
+        )
+        regions = []
+        for m in self.regions:
+            moved = m.copy()
+            moved[box] = warp_mask(m[box], flow, close_radius_px=close)
+            regions.append(moved)
+        self.regions = regions
 
     def _believe(
         self,
         nudge: _Nudge,
-        flow: NDArray[np.float32],
+        flow: ForwardMap,
         clusters: NDArray[np.uint16],
         propagated: NDArray[np.uint16],
         refinement: Refinement,
         contact: bool,
         lost_mask: NDArray[np.bool_] | None,
         lost_px: int,
+        box: Box,
     ) -> None:
-        """Carry the belief to the after grid and take in what this nudge showed."""
+        """Carry the belief to the after grid and take in what this nudge showed; the
+        flow and every mask are of the crop ``box``."""
         if self.belief is None:
             return
         close = self.cfg.masks.close_radius_px
-        self.belief.carry(flow, close_radius_px=close)
+        belief = self.belief.crop(box)
+        belief.carry(flow, close_radius_px=close)
         if nudge.region is not None:
-            region = warp_mask(nudge.region, flow, close_radius_px=close)
-            self.belief.record_attempt(region, nudge.direction, clusters > 0)
-        self.belief.observe(
+            region = warp_mask(nudge.region[box], flow, close_radius_px=close)
+            belief.record_attempt(region, nudge.direction, clusters > 0)
+        belief.observe(
             clusters,
             refinement.events,
             refinement.labels,
@@ -701,6 +757,7 @@ class _Run:
             target=nudge.label,
             independent=self._independent(refinement.labels),
         )
+        self.belief.paste(belief, box)
 
     def _independent(self, labels: NDArray[np.uint16]) -> frozenset[int]:
         """Segments seen to move apart from every segment they touch."""
@@ -744,7 +801,12 @@ class _Run:
         self.hypotheses.append(labels)
         self.frames.append(p.after)
         if self.hooks.on_step is not None:
-            self.hooks.on_step(record, before, p.after, p.flow, labels)
+            # The hook sees the whole frame's flow: the crop's, and no motion outside.
+            shape = labels.shape
+            flow = FlowResult(
+                uncrop(p.flow.flow, p.box, shape), uncrop(p.flow.uncertainty, p.box, shape)
+            )
+            self.hooks.on_step(record, before, p.after, flow, labels)
         return record
 
     def _incomplete(self, p: _Perceived) -> bool:

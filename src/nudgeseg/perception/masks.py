@@ -98,6 +98,8 @@ __all__ = [
     "SegmentEvent",
     "Refinement",
     "SegmentHistory",
+    "ForwardMap",
+    "forward_map",
     "warp_labels",
     "warp_mask",
     "warp_flow",
@@ -220,8 +222,71 @@ class SegmentHistory:
 # --------------------------------------------------------------------------- warping
 
 
+@dataclass(frozen=True)
+class ForwardMap:
+    """Where forward splatting by one flow sends every pixel of its grid.
+
+    A step warps many masks and label images by the same flow (the hypothesis, the
+    clusters, the pile, the belief's masks, the convergence window); the rounding and
+    the collision keys are computed here once, and every warp only looks them up.
+    Build it with :func:`forward_map`; :func:`warp_labels` and :func:`warp_mask` take
+    it wherever they take a flow.
+    """
+
+    shape: tuple[int, int]  # (H, W) of the grid
+    target: NDArray[np.int64]  # (H * W,) flat index of round(p + f(p)), -1 off the grid
+    # (H * W,) collision key of each source: |f(p)| to 1/64 px, times H * W, plus p.
+    key: NDArray[np.int64]
+
+
+def forward_map(flow: NDArray[np.floating]) -> ForwardMap:
+    """The :class:`ForwardMap` of an (H, W, 2) flow, ``(dx, dy)`` pixels."""
+    flow = check_flow("flow", flow)
+    return _forward_map(flow)
+
+
+def _forward_map(
+    flow: NDArray[np.floating], sources: NDArray[np.bool_] | None = None
+) -> ForwardMap:
+    """:func:`forward_map` without the checks; with ``sources`` only their pixels are
+    mapped (the others get target -1), at a cost that follows their number."""
+    h, w = flow.shape[:2]
+    n = h * w
+    f = np.asarray(flow, dtype=np.float32)
+    if sources is None:
+        fx, fy = np.ascontiguousarray(f[..., 0]), np.ascontiguousarray(f[..., 1])
+        tu = np.rint(fx + np.arange(w, dtype=np.float32)).astype(np.int64).ravel()
+        tv = np.rint(fy + np.arange(h, dtype=np.float32)[:, None]).astype(np.int64).ravel()
+        idx = np.arange(n, dtype=np.int64)
+    else:
+        idx = np.flatnonzero(sources)
+        g = f.reshape(n, 2)[idx]
+        fx, fy = np.ascontiguousarray(g[:, 0]), np.ascontiguousarray(g[:, 1])
+        vi, ui = np.divmod(idx, w)
+        tu = np.rint(fx + ui.astype(np.float32)).astype(np.int64)
+        tv = np.rint(fy + vi.astype(np.float32)).astype(np.int64)
+    inside = (tu >= 0) & (tu < w) & (tv >= 0) & (tv < h)
+    target = np.where(inside, tv * w + tu, -1)
+    magnitude = np.hypot(fx, fy).ravel() if fx.size == 0 else cv2.magnitude(fx, fy).ravel()
+    key = np.rint(64.0 * magnitude).astype(np.int64) * n + idx
+    if sources is None:
+        return ForwardMap((h, w), target, key)
+    full_target, full_key = np.full(n, -1, np.int64), np.zeros(n, np.int64)
+    full_target[idx], full_key[idx] = target, key
+    return ForwardMap((h, w), full_target, full_key)
+
+
+def _as_map(flow: NDArray[np.floating] | ForwardMap, shape: tuple[int, int]) -> ForwardMap:
+    """``flow`` as a :class:`ForwardMap` on a grid of ``shape`` (checked)."""
+    if isinstance(flow, ForwardMap):
+        if flow.shape != tuple(shape):
+            raise ValueError(f"forward map has shape {flow.shape}, the mask {tuple(shape)}")
+        return flow
+    return _forward_map(check_flow("flow", flow, shape=shape))
+
+
 def _splat_sources(
-    flow: NDArray[np.float32], sources: NDArray[np.bool_]
+    fmap: ForwardMap, sources: NDArray[np.bool_]
 ) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
     """Forward splatting ``p -> round(p + f(p))`` of the ``sources`` pixels.
 
@@ -230,43 +295,28 @@ def _splat_sources(
     Where several sources land on one pixel, the one with the largest flow magnitude
     (to 1/64 px; ties to the later pixel in raster order) wins: in a nudge it is the
     pushed object that moves most, and a pushed object slides over, not under, what it
-    pushes against. Only the bounding box of the targets is allocated, so the cost
-    follows the number of sources, not the image size.
+    pushes against.
     """
-    h, w = sources.shape
-    box = bounding_box(sources)
-    if box is None:
+    idx = np.flatnonzero(sources)
+    tgt = fmap.target[idx]
+    inside = tgt >= 0
+    idx, tgt = idx[inside], tgt[inside]
+    if idx.size == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    vs, us = np.nonzero(sources[box])
-    vs, us = vs + box[0].start, us + box[1].start
-    f = flow[vs, us]
-    tu = np.rint(us + f[:, 0]).astype(np.int64)
-    tv = np.rint(vs + f[:, 1]).astype(np.int64)
-    inside = (tu >= 0) & (tu < w) & (tv >= 0) & (tv < h)
-    if not inside.any():
-        return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    src = (vs * w + us)[inside].astype(np.int64)
-    tu, tv = tu[inside], tv[inside]
-    u0, v0 = int(tu.min()), int(tv.min())
-    bw = int(tu.max()) - u0 + 1
-    local = (tv - v0) * bw + (tu - u0)
-    m = (int(tv.max()) - v0 + 1) * bw
-    n = h * w
-    mag = np.rint(64.0 * np.hypot(f[inside, 0], f[inside, 1])).astype(np.int64)
+    n = fmap.target.size
     # One integer key orders by magnitude, then source index; the unbuffered maximum
     # keeps the winner per target deterministically (plain fancy assignment with
     # repeated indices does not promise which write survives), and is ~30x faster than
     # sorting.
-    best = np.full(m, -1, dtype=np.int64)
-    np.maximum.at(best, local, mag * n + src)
+    best = np.full(n, -1, dtype=np.int64)
+    np.maximum.at(best, tgt, fmap.key[idx])
     hit = np.flatnonzero(best >= 0)
-    targets = (hit // bw + v0) * w + (hit % bw + u0)
-    return targets, best[hit] % n
+    return hit, best[hit] % n
 
 
 def warp_labels(
     labels: NDArray[np.integer],
-    flow: NDArray[np.floating],
+    flow: NDArray[np.floating] | ForwardMap,
     *,
     close_radius_px: int = MaskConfig.close_radius_px,
 ) -> NDArray[np.uint16]:
@@ -282,7 +332,8 @@ def warp_labels(
     Parameters
     ----------
     labels : (H, W) uint16 hypothesis in frame ``i``, 0 = background.
-    flow : (H, W, 2) float, ``(dx, dy)`` pixels from frame ``i`` to frame ``j``.
+    flow : (H, W, 2) float, ``(dx, dy)`` pixels from frame ``i`` to frame ``j``, or its
+        :class:`ForwardMap`.
     close_radius_px : hole-filling radius, pixels; 0 disables it.
 
     Returns
@@ -290,18 +341,23 @@ def warp_labels(
     (H, W) uint16 labels in frame ``j`` (same label values).
     """
     labels = check_labels("labels", labels)
-    flow = check_flow("flow", flow, shape=labels.shape)
-    return _warp_labels(labels, flow, close_radius_px)
+    return _warp_labels(labels, _as_map(flow, labels.shape), close_radius_px)
 
 
 def _warp_labels(
-    labels: NDArray[np.uint16], flow: NDArray[np.floating], close_radius_px: int
+    labels: NDArray[np.uint16], fmap: ForwardMap, close_radius_px: int
 ) -> NDArray[np.uint16]:
     """:func:`warp_labels` without the input checks."""
-    tgt, src = _splat_sources(flow, labels > 0)
+    tgt, src = _splat_sources(fmap, labels > 0)
     h, w = labels.shape
     out = np.zeros((h, w), np.uint16)
     out.ravel()[tgt] = labels.ravel()[src]
+    _close_each(out, close_radius_px)
+    return out
+
+
+def _close_each(out: NDArray[np.uint16], close_radius_px: int) -> None:
+    """Close each label of ``out`` in place with a disk, filling only unlabelled pixels."""
     area = bounding_box(out > 0, margin_px=close_radius_px + 1)
     if close_radius_px > 0 and area is not None:
         # A disk (a cross at radius 1) rather than a square: a square also fills the
@@ -313,19 +369,23 @@ def _warp_labels(
             win = out[box]
             closed = cv2.morphologyEx((win == k).astype(np.uint8), cv2.MORPH_CLOSE, kernel)
             win[(closed > 0) & (win == 0)] = k
-    return out
 
 
 def warp_mask(
     mask: NDArray[np.bool_],
-    flow: NDArray[np.floating],
+    flow: NDArray[np.floating] | ForwardMap,
     *,
     close_radius_px: int = MaskConfig.close_radius_px,
 ) -> NDArray[np.bool_]:
-    """:func:`warp_labels` for a single boolean mask ``(H, W)``."""
+    """:func:`warp_labels` for a single boolean mask ``(H, W)`` (no collisions to
+    settle: a pixel is in the warped mask if any pixel of the mask lands on it)."""
     mask = check_mask("mask", mask)
-    flow = check_flow("flow", flow, shape=mask.shape)
-    return _warp_labels(mask.view(np.uint8).astype(np.uint16), flow, close_radius_px) > 0
+    fmap = _as_map(flow, mask.shape)
+    tgt = fmap.target[np.flatnonzero(mask)]
+    out = np.zeros(mask.shape, np.uint16)
+    out.ravel()[tgt[tgt >= 0]] = 1
+    _close_each(out, close_radius_px)
+    return out > 0
 
 
 def warp_flow(
@@ -356,7 +416,7 @@ def warp_flow(
         sources = np.ones((h, w), dtype=bool)
     else:
         sources = check_mask("sources", sources, shape=(h, w))
-    tgt, src = _splat_sources(flow, sources)
+    tgt, src = _splat_sources(_forward_map(flow, sources), sources)
     out = np.zeros((h * w, 2), dtype=np.float32)
     out[tgt] = flow.reshape(-1, 2)[src]
     valid = np.zeros(h * w, dtype=bool)

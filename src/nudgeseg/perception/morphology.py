@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Iterator
+from typing import TypeVar
 
 import cv2
 import numpy as np
@@ -23,9 +24,11 @@ __all__ = [
     "near_segments",
     "open_mask",
     "segment_windows",
+    "uncrop",
 ]
 
 Box = tuple[slice, slice]
+_T = TypeVar("_T", bound=np.generic)
 
 
 @functools.lru_cache(maxsize=32)
@@ -112,6 +115,14 @@ def bounding_box(mask: NDArray[np.bool_], *, margin_px: int = 0) -> Box | None:
         slice(max(int(rows[0]) - margin_px, 0), min(int(rows[-1]) + margin_px + 1, h)),
         slice(max(int(cols[0]) - margin_px, 0), min(int(cols[-1]) + margin_px + 1, w)),
     )
+
+
+def uncrop(crop: NDArray[_T], box: Box, shape: tuple[int, int]) -> NDArray[_T]:
+    """The (H, W) (or (H, W, C)) array of ``shape`` holding ``crop`` at ``box``, zero
+    elsewhere, of ``crop``'s dtype."""
+    out = np.zeros((*shape, *crop.shape[2:]), crop.dtype)
+    out[box] = crop
+    return out
 
 
 def segment_windows(

@@ -4,8 +4,11 @@
 and their flow in, a :class:`~nudgeseg.perception.cluster.MotionSegmentation` out. The
 default, :class:`DBSCANSegmenter`, is the paper's DBSCAN on Eqs. (2)-(4) with our
 additions (camera-motion compensation, halo removal, affine splitting, edge
-refinement; each a switch of :class:`~nudgeseg.perception.cluster.ClusterConfig`),
-run on the region of the frame where something can have moved.
+refinement; each a switch of :class:`~nudgeseg.perception.cluster.ClusterConfig`).
+
+The loop hands a segmenter the crop of the frames, of the flow and of ``valid``
+around the pile and the segments (``NudgeSegConfig.roi_margin_px``; the whole frame
+with the ``roi`` addition off): a nudge moves the objects of the pile and nothing else.
 """
 
 from __future__ import annotations
@@ -46,14 +49,15 @@ class MotionSegmenter(Protocol):
 
         Parameters
         ----------
-        before, after : (H, W) uint8 frames i and j.
+        before, after : (H, W) uint8 frames i and j (from the loop: their crop).
         flow : (H, W, 2) float32 flow i -> j, pixels.
         valid : optional (H, W) bool; pixels outside it must not be clustered.
-        roi : optional crop outside which nothing moved; a segmenter may ignore it.
+        roi : optional crop of these arrays outside which nothing moved; a segmenter
+            may ignore it (the loop, which crops the inputs itself, passes none).
 
         Returns
         -------
-        :class:`MotionSegmentation` of the whole (H, W) frame.
+        :class:`MotionSegmentation` of the (H, W) input.
         """
         ...
 
@@ -61,10 +65,11 @@ class MotionSegmenter(Protocol):
 class DBSCANSegmenter:
     """The paper's flow clustering (:func:`~nudgeseg.perception.cluster.segment_motion`).
 
-    With a ``roi`` it clusters only the crop: a nudge moves the objects of the pile and
-    nothing else, and clustering the rest of the table only costs time (it is 3/4 of the
-    frame). The table-plane homography is fitted on the whole frame, where the table
-    dominates (in the crop the objects could outvote it), and handed to the crop.
+    The table-plane homography (``compensate_camera``) is fitted by RANSAC on a sparse
+    grid of the input's flow (every ``homography_step`` pixels). From the loop the input
+    is the crop around the pile, whose margin of table (``roi_margin_px``) and the
+    objects that did not move outvote the few that a nudge moves. Given whole frames
+    and a ``roi``, it fits the homography on the whole frame and clusters the crop.
     """
 
     name = "dbscan"

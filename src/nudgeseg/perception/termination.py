@@ -32,8 +32,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from nudgeseg.perception.checks import check_labels, check_mask
-from nudgeseg.perception.masks import SegmentEvent, mean_iou, warp_labels
-from nudgeseg.perception.morphology import disk, near_segments, open_mask
+from nudgeseg.perception.masks import ForwardMap, SegmentEvent, mean_iou, warp_labels
+from nudgeseg.perception.morphology import Box, disk, near_segments, open_mask
 
 __all__ = [
     "TerminationConfig",
@@ -117,11 +117,31 @@ class ConvergenceWindow:
         self.n = n
         self.hypotheses: list[NDArray[np.uint16]] = []
 
-    def carry(self, flow: NDArray[np.float32], *, close_radius_px: int = 1) -> None:
-        """Warp every hypothesis of the window by a nudge's flow (before -> after)."""
-        self.hypotheses = [
-            warp_labels(h, flow, close_radius_px=close_radius_px) for h in self.hypotheses
-        ]
+    def carry(
+        self,
+        flow: NDArray[np.float32] | ForwardMap,
+        *,
+        close_radius_px: int = 1,
+        box: Box | None = None,
+    ) -> None:
+        """Warp every hypothesis of the window by a nudge's flow (before -> after), or
+        its :class:`~nudgeseg.perception.masks.ForwardMap`.
+
+        With ``box`` the flow is that crop's, ``(h, w, 2)``, and only the crop of each
+        hypothesis moves; outside it a hypothesis stays as it is (the loop's crop holds
+        the pile, which holds every segment).
+        """
+        if box is None:
+            self.hypotheses = [
+                warp_labels(h, flow, close_radius_px=close_radius_px) for h in self.hypotheses
+            ]
+            return
+        carried = []
+        for h in self.hypotheses:
+            moved = h.copy()  # the window's hypotheses are also the run's records
+            moved[box] = warp_labels(h[box], flow, close_radius_px=close_radius_px)
+            carried.append(moved)
+        self.hypotheses = carried
 
     def push(self, labels: NDArray[np.uint16]) -> float:
         """Add the newest hypothesis; the change against the one ``n`` steps back."""

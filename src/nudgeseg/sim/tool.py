@@ -103,10 +103,15 @@ class PIDServo:
         """One physics step of the PID law towards set-point ``target`` (3,)."""
         w, cfg = self.world, self.config
         dt = w.config.timestep_s
-        e = target + self._disturbance(w.time) - w.tool_tip()
-        self._integral = np.clip(self._integral + e * dt, -0.01, 0.01)
+        e = target - w.tool_tip()
+        if cfg.hover_amplitude_m > 0:
+            e = target + self._disturbance(w.time) - w.tool_tip()
+        # np.minimum/np.maximum rather than np.clip: the same values, a third of the
+        # time, and this runs once per physics step (~4000 per nudge).
+        self._integral = np.minimum(np.maximum(self._integral + e * dt, -0.01), 0.01)
         f = cfg.kp * e + cfg.ki * self._integral - cfg.kd * w.tool_velocity()
-        w.set_tool_force(np.clip(f, -cfg.force_limit_n, cfg.force_limit_n))
+        limit = cfg.force_limit_n
+        w.set_tool_force(np.minimum(np.maximum(f, -limit), limit))
         w.step()
 
     def track(self, path: NDArray[np.float64]) -> float:
