@@ -77,8 +77,8 @@ def test_report_of_constructed_results(tmp_path: Path) -> None:
     rf = ResultsFile(tmp_path / RESULTS_NAME)
     rf.append(
         [
-            _row("rocks", 0, "nudgeseg", 0.2),
-            _row("rocks", 1, "nudgeseg", 0.4, nudges=6),
+            _row("rocks", 0, "nudgeseg", 0.2, peak_rss_mib=512.4),
+            _row("rocks", 1, "nudgeseg", 0.4, nudges=6, peak_rss_mib=733.6),
             _row("rocks", 2, "nudgeseg", None, status="error", error="RuntimeError: sim fault"),
             _row("rocks", 0, "passive-fh", None, status="error", error="OSError: disk full"),
             _row("rocks", 0, "nudgeseg", 0.9, noise="A30"),
@@ -98,6 +98,11 @@ def test_report_of_constructed_results(tmp_path: Path) -> None:
     assert "### Table III: Rocks" in md and "| 0.90 |" in md.split("### Table III")[1]
     assert "| 25.0 ± 0.0 |" in md  # UOIS overlap F in percent
     assert "sim fault" in md
+    # The time table gives each method's largest worker memory ("-" where none is known).
+    timing = md.split("### Time per trial")[1].split("###")[0]
+    assert "peak worker memory, MiB" in timing
+    assert re.search(r"^\| nudgeseg \|.*\| 734 \|$", timing, flags=re.M)
+    assert re.search(r"^\| passive-fh \|.*\| - \|$", timing, flags=re.M)
     page = rep.html.read_text()
     # Gallery: the failure first, then increasing IoU.
     heads = re.findall(r"<b>rocks trial (\d) \(seed \d+\) · ([a-z-]+)( · noise A30)?</b>", page)

@@ -194,7 +194,11 @@ class DISConfig:
     rho_blur_sigma: float = 1.0  # Gaussian sigma smoothing rho against speckle, pixels (0 = off)
     finest_scale: int | None = 1  # finest pyramid level solved (0 = full res, None = preset's)
     variational_iterations: int | None = None  # variational refinement iterations (None = preset's)
-    patch_stride: int | None = None  # pixels between patch centres (None = preset's, 4)
+    # Pixels between patch centres (None = the preset's, 4). 3 brings DIS on the loop's
+    # crop back to the whole frame's end-point error on moving pixels (2.55 against
+    # 2.82 px on rocks tuning steps) at 1.5x the time, but lowered the IoU on tuning
+    # seeds 0-29 (rocks 0.737 -> 0.718, grassmoss 0.711 -> 0.686), so it stays 4.
+    patch_stride: int | None = None
 
     def __post_init__(self) -> None:
         if self.preset not in _PRESETS:
