@@ -244,7 +244,8 @@ def test_the_flow_of_a_crop_is_computed_on_the_crop_only() -> None:
     crop = estimate_crop(dis, frame(a, 0), frame(b, 1), box)
     own = dis.estimate_images(np.ascontiguousarray(a[box]), np.ascontiguousarray(b[box]))
     assert crop.flow.shape == (160, 200, 2) and crop.uncertainty.shape == (160, 200)
-    np.testing.assert_array_equal(crop.flow, own.flow)
+    # (equal up to DIS's multi-threaded summation order)
+    np.testing.assert_allclose(crop.flow, own.flow, atol=1e-4)
     inner = disc[box] & (cv2.erode(disc[box].astype(np.uint8), np.ones((15, 15))) > 0)
     np.testing.assert_allclose(np.median(crop.flow[inner], axis=0), (5, 2), atol=0.3)
 
@@ -256,7 +257,7 @@ def test_the_flow_of_a_crop_is_computed_on_the_crop_only() -> None:
 
     full = dis.estimate(frame(a, 0), frame(b, 1))
     cropped = estimate_crop(FullOnly(), frame(a, 0), frame(b, 1), box)
-    np.testing.assert_array_equal(cropped.flow, full.flow[box])
-    np.testing.assert_array_equal(cropped.uncertainty, full.uncertainty[box])
+    np.testing.assert_allclose(cropped.flow, full.flow[box], atol=1e-4)
+    np.testing.assert_allclose(cropped.uncertainty, full.uncertainty[box], atol=1e-4)
     whole = estimate_crop(FullOnly(), frame(a, 0), frame(b, 1), None)
     assert whole.flow.shape == (H, W, 2)
