@@ -392,3 +392,18 @@ def test_a_bad_mujoco_gl_is_named_by_the_commands_that_render(world: Path) -> No
     assert "MUJOCO_GL='bogus' cannot render" in last and "values that work here: egl" in last
     assert "Traceback" not in done.stderr
     assert _snapshot(world) == before
+
+
+def test_an_animation_keeps_its_frames_and_refuses_a_wrong_shape(tmp_path: Path) -> None:
+    import imageio.v3 as iio
+
+    frames = np.zeros((3, 40, 60, 3), np.uint8)
+    frames[0, :, :30] = (200, 30, 30)
+    frames[1, 10:30, 20:40] = (30, 200, 30)
+    frames[2] = np.linspace(0, 255, 60, dtype=np.uint8)[None, :, None]
+    io.write_gif(tmp_path / "run.gif", frames, duration_ms=300)
+    back = np.asarray(iio.imread(tmp_path / "run.gif", index=None))[..., :3]
+    assert back.shape == frames.shape
+    assert np.abs(back.astype(int) - frames.astype(int)).mean() < 4.0
+    with pytest.raises(ValueError, match=r"\(N, H, W, 3\) uint8.*\(40, 60\)"):
+        io.write_gif(tmp_path / "bad.gif", frames[0, ..., 0])

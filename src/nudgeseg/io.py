@@ -97,13 +97,31 @@ def save_npy(path: str | Path, array: NDArray[np.generic]) -> None:
 
 
 def write_gif(path: str | Path, frames: NDArray[np.uint8], *, duration_ms: int = 700) -> None:
-    """Write an animation (N, H, W, 3) uint8 as a looping GIF, atomically."""
-    import imageio.v3 as iio
+    """Write an animation (N, H, W, 3) uint8 as a looping GIF, atomically.
 
-    data = iio.imwrite(
-        "<bytes>", np.asarray(frames), extension=".gif", duration=duration_ms, loop=0
+    Each frame gets its own 256-colour palette from Pillow's fast octree quantizer,
+    without dithering: 20x faster than imageio's default (median cut with dithering;
+    1.4 s against 0.07 s for 24 frames of 400 x 300), which made the animation the
+    largest cost of writing a trial's pictures.
+    """
+    from PIL import Image
+
+    arr = np.asarray(frames)
+    if arr.ndim != 4 or arr.shape[-1] != 3 or arr.dtype != np.uint8 or len(arr) == 0:
+        raise ValueError(
+            f"frames must be (N, H, W, 3) uint8 with N >= 1, got {arr.dtype} {arr.shape}"
+        )
+    images = [
+        Image.fromarray(np.ascontiguousarray(f)).quantize(
+            colors=256, method=Image.Quantize.FASTOCTREE, dither=Image.Dither.NONE
+        )
+        for f in arr
+    ]
+    buf = io.BytesIO()
+    images[0].save(
+        buf, format="GIF", save_all=True, append_images=images[1:], duration=duration_ms, loop=0
     )
-    atomic_write_bytes(path, data)
+    atomic_write_bytes(path, buf.getvalue())
 
 
 def write_png(path: str | Path, image: NDArray[np.generic]) -> None:
