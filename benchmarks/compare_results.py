@@ -3,7 +3,7 @@
 A change that should not change results is checked by rerunning the same trials and
 comparing: every (sequence, trial, method, noise) present in both runs must have the
 same scores (IoU, DR, every per-object IoU, ...), the same number of nudges and the same
-termination. Timings, hosts and paths are ignored.
+termination. Timings, memory, hosts and paths are ignored.
 
     python benchmarks/compare_results.py BEFORE_DIR AFTER_DIR
 
@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any
 
 #: Fields that vary from run to run without the method's output changing.
-IGNORED = {"seconds", "host", "pid", "finished_at", "trial_dir", "traceback"}
+IGNORED = {"seconds", "host", "pid", "finished_at", "trial_dir", "traceback", "peak_rss_mib"}
 
 
 def load(folder: Path) -> dict[tuple[Any, ...], dict[str, Any]]:
