@@ -276,13 +276,15 @@ def _forward_map(
     return ForwardMap((h, w), full_target, full_key)
 
 
-def _as_map(flow: NDArray[np.floating] | ForwardMap, shape: tuple[int, int]) -> ForwardMap:
-    """``flow`` as a :class:`ForwardMap` on a grid of ``shape`` (checked)."""
+def _as_map(flow: NDArray[np.floating] | ForwardMap, sources: NDArray[np.bool_]) -> ForwardMap:
+    """``flow`` as a :class:`ForwardMap` on the grid of ``sources`` (checked); a bare flow
+    is mapped at the ``sources`` pixels only, so a one-off warp costs what they do."""
+    shape = tuple(sources.shape)
     if isinstance(flow, ForwardMap):
-        if flow.shape != tuple(shape):
-            raise ValueError(f"forward map has shape {flow.shape}, the mask {tuple(shape)}")
+        if flow.shape != shape:
+            raise ValueError(f"forward map has shape {flow.shape}, the mask {shape}")
         return flow
-    return _forward_map(check_flow("flow", flow, shape=shape))
+    return _forward_map(check_flow("flow", flow, shape=shape), sources)
 
 
 def _splat_sources(
@@ -341,7 +343,7 @@ def warp_labels(
     (H, W) uint16 labels in frame ``j`` (same label values).
     """
     labels = check_labels("labels", labels)
-    return _warp_labels(labels, _as_map(flow, labels.shape), close_radius_px)
+    return _warp_labels(labels, _as_map(flow, labels > 0), close_radius_px)
 
 
 def _warp_labels(
@@ -380,7 +382,7 @@ def warp_mask(
     """:func:`warp_labels` for a single boolean mask ``(H, W)`` (no collisions to
     settle: a pixel is in the warped mask if any pixel of the mask lands on it)."""
     mask = check_mask("mask", mask)
-    fmap = _as_map(flow, mask.shape)
+    fmap = _as_map(flow, mask)
     tgt = fmap.target[np.flatnonzero(mask)]
     out = np.zeros(mask.shape, np.uint16)
     out.ravel()[tgt[tgt >= 0]] = 1
