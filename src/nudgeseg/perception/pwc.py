@@ -76,6 +76,8 @@ __all__ = [
     "uncertainty_from_rho",
     "load_weights",
     "save_weights",
+    "read_weights_blob",
+    "load_checked_state",
 ]
 
 WEIGHTS_FORMAT = "nudgeseg-pwc-v1"
@@ -436,6 +438,59 @@ def save_weights(
     return p
 
 
+def read_weights_blob(p: Path, format_tag: str, what: str) -> dict[str, Any]:
+    """The dict of a NudgeSeg weights file ``p`` whose ``format`` is ``format_tag``.
+
+    Raises
+    ------
+    WeightsError
+        naming the file (and ``what`` it should hold), if it is missing, not a readable
+        torch file, or of another format.
+    """
+    torch = _torch()
+    if not p.is_file():
+        raise WeightsError(f"{what} weights file {p} not found")
+    try:
+        blob = torch.load(p, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises many types here: pickle, zip, EOF, Runtime
+        raise WeightsError(
+            f"{what} weights file {p} is corrupt or not a torch file: "
+            f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
+        ) from exc
+    if not isinstance(blob, dict) or blob.get("format") != format_tag:
+        raise WeightsError(
+            f"{p} is not a NudgeSeg {what} weights file (expected format {format_tag!r}, "
+            f"got {blob.get('format') if isinstance(blob, dict) else type(blob).__name__!r})"
+        )
+    return blob
+
+
+def load_checked_state(net: torch.nn.Module, blob: dict[str, Any], p: Path, what: str) -> None:
+    """Load ``blob["state_dict"]`` into ``net`` (then eval mode) after checking that every
+    tensor is there, has the network's shape and is finite; :class:`WeightsError`
+    naming the file ``p`` and the network ``what`` otherwise."""
+    torch = _torch()
+    state = blob.get("state_dict")
+    if not isinstance(state, dict):
+        raise WeightsError(f"{p} holds no state_dict")
+    want = net.state_dict()
+    problems = [
+        f"{k} has shape {tuple(state[k].shape)}, the network needs {tuple(v.shape)}"
+        for k, v in want.items()
+        if k in state and tuple(state[k].shape) != tuple(v.shape)
+    ]
+    problems += [f"missing {k} {tuple(v.shape)}" for k, v in want.items() if k not in state]
+    problems += [f"unexpected {k}" for k in state if k not in want]
+    if problems:
+        more = f" (and {len(problems) - 5} more)" if len(problems) > 5 else ""
+        raise WeightsError(f"weights in {p} do not fit {what}: " + "; ".join(problems[:5]) + more)
+    bad = [k for k, v in state.items() if not bool(torch.isfinite(v.float()).all())]
+    if bad:
+        raise WeightsError(f"weights in {p} are not finite: {bad[:5]}")
+    net.load_state_dict({k: v.float() for k, v in state.items()})
+    net.eval()
+
+
 def load_weights(
     path: str | Path | None = None, *, config: PWCConfig | None = None
 ) -> tuple[torch.nn.Module, dict[str, Any]]:
@@ -457,48 +512,14 @@ def load_weights(
         not a NudgeSeg PWC-Net weights file, or holds tensors that do not fit the
         network (wrong shapes, missing or unexpected parameters).
     """
-    torch = _torch()
     p = Path(DEFAULT_WEIGHTS if path is None else path)
-    if not p.is_file():
-        raise WeightsError(f"PWC-Net weights file {p} not found")
-    try:
-        blob = torch.load(p, map_location="cpu", weights_only=True)
-    except Exception as exc:  # torch raises many types here: pickle, zip, EOF, Runtime
-        raise WeightsError(
-            f"PWC-Net weights file {p} is corrupt or not a torch file: "
-            f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
-        ) from exc
-    if not isinstance(blob, dict) or blob.get("format") != WEIGHTS_FORMAT:
-        raise WeightsError(
-            f"{p} is not a NudgeSeg PWC-Net weights file (expected format {WEIGHTS_FORMAT!r}, "
-            f"got {blob.get('format') if isinstance(blob, dict) else type(blob).__name__!r})"
-        )
+    blob = read_weights_blob(p, WEIGHTS_FORMAT, "PWC-Net")
     try:
         cfg = config or PWCConfig.from_dict(dict(blob["config"]))
     except (KeyError, TypeError, ValueError) as exc:
         raise WeightsError(f"{p} holds an invalid PWCConfig: {exc}") from exc
-    state = blob.get("state_dict")
-    if not isinstance(state, dict):
-        raise WeightsError(f"{p} holds no state_dict")
     net = build_network(cfg, seed=0)
-    want = net.state_dict()
-    problems = [
-        f"{k} has shape {tuple(state[k].shape)}, the network needs {tuple(v.shape)}"
-        for k, v in want.items()
-        if k in state and tuple(state[k].shape) != tuple(v.shape)
-    ]
-    problems += [f"missing {k} {tuple(v.shape)}" for k, v in want.items() if k not in state]
-    problems += [f"unexpected {k}" for k in state if k not in want]
-    if problems:
-        more = f" (and {len(problems) - 5} more)" if len(problems) > 5 else ""
-        raise WeightsError(
-            f"weights in {p} do not fit the PWC-Net {cfg}: " + "; ".join(problems[:5]) + more
-        )
-    bad = [k for k, v in state.items() if not bool(torch.isfinite(v.float()).all())]
-    if bad:
-        raise WeightsError(f"weights in {p} are not finite: {bad[:5]}")
-    net.load_state_dict({k: v.float() for k, v in state.items()})
-    net.eval()
+    load_checked_state(net, blob, p, f"the PWC-Net {cfg}")
     meta = blob.get("meta", {})
     return net, dict(meta) if isinstance(meta, dict) else {}
 
