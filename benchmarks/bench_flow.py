@@ -1,17 +1,20 @@
-"""Flow benchmark: the compact PWC-Net against OpenCV DIS (a benchmark, not a test).
+"""Flow benchmark: the learned flow and the compact PWC-Net against OpenCV DIS.
 
-Prints, as markdown tables:
+(A benchmark, not a test.) Prints, as markdown tables:
 
-1. end-point error (EPE, px) and angular error (AE, degrees) of ``pwc`` and DIS
+1. end-point error (EPE, px) and angular error (AE, degrees) of ``learned`` (DIS
+   refined by a network, :mod:`nudgeseg.perception.refine`), ``pwc`` and DIS
    (``ultrafast``, ``fast``, ``medium``) on held-out simulator pairs at 800x600 (scene
    seeds from ``HELDOUT_SEED_BASE``, disjoint from training) and on the Middlebury
    Hydrangea pair and the MPI-Sintel clean alley_1 and market_5 pairs of
    ../shared/data/flow;
 2. quality of the uncertainty: sparsification (mean EPE of the pixels left after
    removing the most uncertain fraction) and AUSE, the area between that curve and the
-   oracle's (pixels removed by their true EPE), for the network's rho and for DIS's
+   oracle's (pixels removed by their true EPE), for the networks' rho and for DIS's
    forward-backward rho; absolute (px) and relative (curves divided by the full EPE);
-3. inference time per 800x600 pair on one thread.
+3. inference time per 800x600 pair and per 330x250 crop (the size of the loop's crop
+   around a pile) on one thread, and each method's ratio to ``dis-ultrafast`` (the
+   method's default DIS: flow and forward-backward rho).
 
 Run with one thread on a shared machine:
 
@@ -140,11 +143,14 @@ def ause(errors: NDArray[np.float64], uncertainty: NDArray[np.float64]) -> tuple
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--weights", default=None, help="PWC-Net weights (default: shipped)")
+    ap.add_argument(
+        "--learned-weights", default=None, help="learned-flow weights (default: shipped)"
+    )
     ap.add_argument("--heldout", type=int, default=24, help="held-out simulator pairs")
     ap.add_argument("--heldout-cache", default="/tmp/nudgeseg-flow-heldout")
     ap.add_argument("--data", default=str(FLOW_DIR), help="folder of the real pairs")
     ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--timing-runs", type=int, default=5)
+    ap.add_argument("--timing-runs", type=int, default=15)
     args = ap.parse_args()
 
     import torch
@@ -153,19 +159,23 @@ def main() -> None:
     cv2.setNumThreads(args.threads)
     from nudgeseg.perception.flow import DISConfig, DISFlow, FlowResult
     from nudgeseg.perception.pwc import PWCFlow
+    from nudgeseg.perception.refine import LearnedFlow
 
     pwc = PWCFlow(args.weights)
-    methods: dict[str, PWCFlow | DISFlow] = {"pwc": pwc}
+    learned = LearnedFlow(args.learned_weights)
+    methods: dict[str, PWCFlow | DISFlow | LearnedFlow] = {"learned": learned, "pwc": pwc}
     for preset in ("ultrafast", "fast", "medium"):
         methods[f"dis-{preset}"] = DISFlow(DISConfig(preset=preset))
     print(
         f"machine: {platform.machine()}, {os.cpu_count()} cores, {args.threads} thread(s); "
         f"torch {torch.__version__}, OpenCV {cv2.__version__}"
     )
-    print(
-        f"pwc weights: {pwc.weights} ({pwc.meta.get('steps')} steps, "
-        f"{pwc.meta.get('minutes', 0):.1f} min)\n"
-    )
+    for name, est in (("learned", learned), ("pwc", pwc)):
+        print(
+            f"{name} weights: {est.weights} ({est.meta.get('steps')} steps, "
+            f"{est.meta.get('minutes', 0):.1f} min)"
+        )
+    print()
 
     sim = heldout_pairs(args.heldout, Path(args.heldout_cache))
     groups = {"sim (held-out)": sim}
@@ -228,22 +238,30 @@ def main() -> None:
         for m in names:
             c, o = curves[g, m]
             print(f"| {g} | {m} | " + " | ".join(f"{c[i]:.3f}" for i in show) + " |")
-            if m == "pwc" or m == "dis-medium":
+            if m in ("learned", "pwc", "dis-ultrafast"):
                 print(f"| {g} | oracle of {m} | " + " | ".join(f"{o[i]:.3f}" for i in show) + " |")
 
-    print(
-        f"\n## Inference time per 800x600 pair, {args.threads} thread(s), median of "
-        f"{args.timing_runs} (flow and uncertainty)"
-    )
     p = groups["sim (held-out)"][0]
-    for m, est in methods.items():
-        est.estimate_images(p.a, p.b)
-        ts = []
-        for _ in range(args.timing_runs):
-            t = time.perf_counter()
-            est.estimate_images(p.a, p.b)
-            ts.append(time.perf_counter() - t)
-        print(f"- {m}: {statistics.median(ts) * 1000:.0f} ms")
+    crop = (slice(175, 425), slice(235, 565))  # 330 x 250, the loop's typical crop
+    for label, (a, b) in (
+        ("800x600 pair", (p.a, p.b)),
+        ("330x250 crop", (np.ascontiguousarray(p.a[crop]), np.ascontiguousarray(p.b[crop]))),
+    ):
+        print(
+            f"\n## Inference time per {label}, {args.threads} thread(s), median of "
+            f"{args.timing_runs} (flow and uncertainty)"
+        )
+        times = {}
+        for m, est in methods.items():
+            est.estimate_images(a, b)
+            ts = []
+            for _ in range(args.timing_runs):
+                t = time.perf_counter()
+                est.estimate_images(a, b)
+                ts.append(time.perf_counter() - t)
+            times[m] = statistics.median(ts)
+        for m, t in times.items():
+            print(f"- {m}: {t * 1000:.1f} ms ({t / times['dis-ultrafast']:.2f}x dis-ultrafast)")
 
 
 if __name__ == "__main__":

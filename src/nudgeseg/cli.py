@@ -429,7 +429,10 @@ def _add_run_parsers(sub: Any) -> None:
             "--flow",
             default="dis",
             choices=tuple(FLOW_BACKENDS),
-            help="flow backend: dis (default), pwc (learned) or oracle (ground truth)",
+            help=(
+                "flow backend: dis (default), learned (DIS refined by a network), pwc or "
+                "oracle (ground truth)"
+            ),
         )
         add_method_args(p, variants=True)
         if name == "run":
@@ -467,7 +470,9 @@ def _add_segment_parser(sub: Any) -> None:
         action="store_true",
         help="replace an earlier run's files in --out (nothing else there is touched)",
     )
-    p.add_argument("--flow", default="dis", choices=SEGMENT_FLOWS, help="flow backend: dis or pwc")
+    p.add_argument(
+        "--flow", default="dis", choices=SEGMENT_FLOWS, help="flow backend: dis, learned or pwc"
+    )
     p.add_argument(
         "--seed",
         type=bounded_int("--seed", 0, MAX_SEED),
@@ -499,7 +504,9 @@ def _add_live_parser(sub: Any) -> None:
         help="intrinsics, table plane and first pose, as in a recording's camera.json",
     )  # fmt: skip
     p.add_argument("--out", required=True, help="output folder (new or empty)")
-    p.add_argument("--flow", default="dis", choices=SEGMENT_FLOWS, help="flow backend: dis or pwc")
+    p.add_argument(
+        "--flow", default="dis", choices=SEGMENT_FLOWS, help="flow backend: dis, learned or pwc"
+    )
     p.add_argument(
         "--seed",
         type=bounded_int("--seed", 0, MAX_SEED),

@@ -153,11 +153,11 @@ def test_all_covers_every_table(ycb_dir: Path) -> None:
     blocks = all_tables_blocks()
     settings = dataclasses.replace(SMALL, ycb_dir=str(ycb_dir))
     keys = {k for j in plan_jobs(blocks, trials=1, settings=settings) for k in j.keys}
-    # Tables I-II: every method but pwc-flow and the without-* ones on the four
-    # sequences; Table III: 6 noisy settings x 2 flows.
-    assert NOT_IN_TABLES == ("pwc-flow", *ADDITION_METHODS)
+    # Tables I-II: every method but the learned flows and the without-* ones on the
+    # four sequences; Table III: 6 noisy settings x 2 flows.
+    assert NOT_IN_TABLES == ("learned-flow", "learned-rho", "pwc-flow", *ADDITION_METHODS)
     assert len(keys) == 4 * (len(METHODS) - len(NOT_IN_TABLES)) + 6 * 2
-    assert not any(k[2] == "pwc-flow" for k in keys)
+    assert not any(k[2] in ("pwc-flow", "learned-flow", "learned-rho") for k in keys)
     assert ("grassmoss", 0, "oracle-flow", "A30") in keys
 
 

@@ -25,6 +25,7 @@ from nudgeseg.perception.flow import (
     estimate_crop,
     forward_backward_error,
     make_flow_estimator,
+    rho_scale,
     warp_by_flow,
 )
 from nudgeseg.robot.interface import Frame
@@ -184,9 +185,23 @@ def test_registry() -> None:
         make_flow_estimator("oracle")
     oracle = make_flow_estimator("oracle", lookup=lambda i, j: (None, None))
     assert isinstance(oracle, OracleFlow)
-    assert "pwc" in FLOW_BACKENDS
+    assert "pwc" in FLOW_BACKENDS and "learned" in FLOW_BACKENDS
     with pytest.raises(ValueError, match="unknown flow backend"):
         make_flow_estimator("raft")
+
+
+def test_rho_scale_defaults_to_one_and_is_checked() -> None:
+    from nudgeseg.eval.trial import NoisyFlow
+
+    dis = DISFlow()
+    assert rho_scale(dis) == 1.0
+    dis.rho_scale = 3.0  # type: ignore[attr-defined]
+    assert rho_scale(dis) == 3.0
+    # the Table III wrapper keeps its base's units
+    assert rho_scale(NoisyFlow(dis, eps_magnitude_pct=5, eps_angle_deg=0, seed=0)) == 3.0
+    dis.rho_scale = 0.0  # type: ignore[attr-defined]
+    with pytest.raises(ValueError, match="rho_scale"):
+        rho_scale(dis)
 
 
 def test_dis_config_rejects_bad_values() -> None:

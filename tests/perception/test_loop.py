@@ -361,12 +361,16 @@ def test_flow_above_the_uncertainty_bound_is_not_clustered() -> None:
             return super().segment(before, after, flow, valid=valid, roi=roi)
 
     a = _square(80, 120)
-    for bound in (2.0, None):
+    # rho is 0 or 5: a bound of 2 drops the ring; scaled by 3 (a backend in other units)
+    # it keeps it
+    for bound, scale in ((2.0, 1.0), (2.0, 3.0), (None, 1.0)):
         seen.clear()
         config = dataclasses.replace(SCRIPTED, max_flow_uncertainty=bound, max_nudges=2)
+        flow = _ZeroFlow()
+        flow.rho_scale = scale  # type: ignore[attr-defined]  # a backend's rho units
         run_nudgeseg(
             FakeRobot(n_blobs=2, seed=0),
-            _ZeroFlow(),
+            flow,
             config=config,
             segmenter=Recording(lambda n: lab(a)),
         )
@@ -377,7 +381,8 @@ def test_flow_above_the_uncertainty_bound_is_not_clustered() -> None:
         assert len(seen) == 2
         for v in seen:
             assert v is not None
-            np.testing.assert_array_equal(v, rho <= bound)
+            np.testing.assert_array_equal(v, rho <= bound * scale)
+            assert v.all() == (scale == 3.0)
 
 
 def test_a_step_works_on_the_pile_and_segments_grown_by_the_roi_margin() -> None:

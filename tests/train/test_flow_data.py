@@ -14,6 +14,7 @@ torch = pytest.importorskip("torch", reason="training the PWC-Net needs torch==2
 from nudgeseg import io  # noqa: E402
 from nudgeseg.perception.flow import warp_by_flow  # noqa: E402
 from nudgeseg.perception.pwc import PWCConfig, load_weights  # noqa: E402
+from nudgeseg.perception.refine import RefineConfig, load_refine_weights  # noqa: E402
 from nudgeseg.train import cli_flow  # noqa: E402
 from nudgeseg.train.flow_data import (  # noqa: E402
     HELDOUT_SEED_BASE,
@@ -29,6 +30,7 @@ from nudgeseg.train.train_flow import (  # noqa: E402
     FlowTrainConfig,
     checkpoint_path,
     make_batch,
+    recipe,
     train_flow,
 )
 
@@ -194,6 +196,49 @@ def test_train_flow_writes_loadable_weights_and_resumes(tmp_path: Path) -> None:
         train_flow(out, 0.1, config=cfg, network=PWCConfig(), data=data, progress=False)
 
 
+def test_make_batch_keeps_hidden_pixels_only_when_asked() -> None:
+    data = synthetic_arrays()
+    valid = data.valid.copy()
+    valid[:, :, :20] = False  # "hidden": not visible at the landing point
+    data = PairArrays(data.image0, data.image1, data.flow, valid, data.kind, data.scene_seed)
+    base = FlowTrainConfig(batch_size=4, crop=(64, 64), flying_fraction=0.0, scale_probability=0)
+    for hidden_weight in (0.0, 0.5):
+        cfg = FlowTrainConfig(**{**base.__dict__, "hidden_weight": hidden_weight})
+        b = make_batch(data, np.random.default_rng(3), cfg)
+        hidden = b.valid == 0
+        assert hidden.any() and (b.valid == 1).any()
+        assert np.all(b.weight[~hidden] == 1.0) and np.all(b.weight[hidden] == hidden_weight)
+        # the flow of hidden pixels is kept where they count, zeroed where they do not
+        kept = np.abs(b.flow[hidden]).sum(-1) > 0
+        assert kept.any() == (hidden_weight > 0) or np.abs(b.flow).max() == 0
+
+
+@pytest.mark.slow
+def test_train_learned_flow_writes_loadable_weights_and_resumes(tmp_path: Path) -> None:
+    data = synthetic_arrays()
+    small = RefineConfig(channels=(4, 4, 4))
+    cfg = FlowTrainConfig(
+        batch_size=2, crop=(64, 64), warmup_steps=1, checkpoint_every_s=1e9, hidden_weight=1.0
+    )
+    out = tmp_path / "learned.pt"
+    train_flow(out, 0.02, config=cfg, network=small, data=data, progress=False)
+    net, meta = load_refine_weights(out)
+    assert net.config == small and meta["steps"] >= 1 and meta["model"] == "learned"
+    train_flow(out, 0.04, config=cfg, network=small, data=data, progress=False)
+    _, meta2 = load_refine_weights(out)
+    assert meta2["steps"] > meta["steps"] and meta2["minutes"] >= 0.04
+    with pytest.raises(ValueError, match="checkpoint"):  # a PWC-Net cannot resume it
+        train_flow(out, 0.1, config=cfg, network=TINY, data=data, progress=False)
+
+
+def test_recipes_name_their_models() -> None:
+    config, network = recipe("learned")
+    assert isinstance(network, RefineConfig) and config.hidden_weight == 1.0
+    assert isinstance(recipe("pwc")[1], PWCConfig)
+    with pytest.raises(ValueError, match="'raft'"):
+        recipe("raft")
+
+
 # ----------------------------------------------------------------------------- CLI
 
 
@@ -216,7 +261,7 @@ def write_pair(tmp_path: Path, shape_b: tuple[int, int] = (60, 80)) -> tuple[Pat
     return tmp_path / "a.png", tmp_path / "b.png"
 
 
-@pytest.mark.parametrize("method", ["dis", "pwc"])
+@pytest.mark.parametrize("method", ["dis", "learned", "pwc"])
 def test_flow_command_writes_flow_and_uncertainty(tmp_path: Path, method: str) -> None:
     a, b = write_pair(tmp_path)
     args = parse(["flow", str(a), str(b), "--method", method, "--out", str(tmp_path / "o")])
@@ -238,7 +283,7 @@ def test_flow_command_bad_input_raises_value_error(
     a, b = write_pair(tmp_path)
     out = str(tmp_path / "o")
     # Methods and presets are the registries' keys; the parser names the bad value.
-    assert cli_flow.FLOW_METHODS == ("dis", "pwc")
+    assert cli_flow.FLOW_METHODS == ("dis", "learned", "learned-rho", "pwc")
     assert cli_flow.DIS_PRESETS == ("ultrafast", "fast", "medium")
     for option, bad in (("--method", "raft"), ("--preset", "slow")):
         with pytest.raises(SystemExit) as exit_info:
@@ -265,6 +310,8 @@ def test_flow_command_bad_input_raises_value_error(
 def test_train_flow_command_parses() -> None:
     args = parse(["train-flow", "--out", "w.pt", "--minutes", "2.5"])
     assert args.minutes == 2.5 and args.func is cli_flow.cmd_train_flow and not args.no_resume
+    assert args.model == "learned" and args.threads is None
+    assert parse(["train-flow", "--out", "w.pt", "--minutes", "1", "--model", "pwc"]).model == "pwc"
     args.minutes = 0
     with pytest.raises(ValueError, match="--minutes"):
         args.func(args)

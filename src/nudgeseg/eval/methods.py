@@ -22,6 +22,10 @@ through :func:`nudgeseg.eval.trial.run_trial`, scored on its final frame.
 - ``no-propagation``: the previous hypothesis is merged without warping it by the flow.
 - ``no-verification``: the run ends at convergence, without the verification nudges.
 - ``oracle-flow``: the simulator's ground-truth flow instead of DIS.
+- ``learned-flow``: the learned flow, DIS refined by a small network, and its
+  uncertainty (:mod:`nudgeseg.perception.refine`) instead of DIS alone.
+- ``learned-rho``: DIS's flow with that network's uncertainty instead of DIS's
+  forward-backward rho.
 - ``pwc-flow``: the learned PWC-Net flow and uncertainty (:mod:`nudgeseg.perception.pwc`)
   instead of DIS.
 
@@ -255,6 +259,18 @@ METHODS: dict[str, Method] = {
         "active",
         "NudgeSeg with the simulator's ground-truth flow",
         lambda s: dataclasses.replace(s, flow="oracle"),
+    ),
+    "learned-flow": Method(
+        "learned-flow",
+        "active",
+        "NudgeSeg with the learned flow (DIS refined by a network) and its uncertainty",
+        lambda s: dataclasses.replace(s, flow="learned"),
+    ),
+    "learned-rho": Method(
+        "learned-rho",
+        "active",
+        "NudgeSeg with DIS's flow and the learned uncertainty (the network's rho)",
+        lambda s: dataclasses.replace(s, flow="learned-rho"),
     ),
     "pwc-flow": Method(
         "pwc-flow",

@@ -154,12 +154,13 @@ class Block:
     noises: tuple[NoiseSetting, ...] = (NoiseSetting(),)  # flow noise (passive: none only)
 
 
-#: Methods ``--all`` leaves out: ``pwc-flow`` is in none of Tables I-III (it compares
-#: our learned flow with DIS, docs/flow.md) and costs 3-10x a DIS trial on a CPU, which
-#: would nearly double the run; ``--methods pwc-flow`` runs it on the same trials. The
+#: Methods ``--all`` leaves out: ``learned-flow``, ``learned-rho`` and ``pwc-flow`` are in none of
+#: Tables I-III (they compare our learned flows with DIS, docs/flow.md; pwc costs 3-10x
+#: a DIS trial on a CPU); ``--methods learned-flow,pwc-flow`` runs them on the same
+#: trials. The
 #: ``without-*`` ablations (one addition beyond the paper off each) are 15 more NudgeSeg
 #: runs per trial; ``benchmarks/bench_additions.py`` runs them.
-NOT_IN_TABLES: tuple[str, ...] = ("pwc-flow", *ADDITION_METHODS)
+NOT_IN_TABLES: tuple[str, ...] = ("learned-flow", "learned-rho", "pwc-flow", *ADDITION_METHODS)
 
 
 def all_tables_blocks() -> tuple[Block, ...]:
@@ -521,6 +522,8 @@ def _pool_init(threads: int, parent: int | None = None) -> None:
     if parent is not None:
         _die_with_parent(parent)
     os.environ.setdefault("MUJOCO_GL", "egl")
+    # torch (the learned flows) reads this when a trial first imports it
+    os.environ.setdefault("OMP_NUM_THREADS", str(threads))
     import cv2
 
     cv2.setNumThreads(threads)

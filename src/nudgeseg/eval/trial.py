@@ -35,6 +35,7 @@ from nudgeseg.perception.flow import (
     FlowResult,
     estimate_crop,
     make_flow_estimator,
+    rho_scale,
 )
 from nudgeseg.perception.loop import (
     LoopHooks,
@@ -62,6 +63,7 @@ class NoisyFlow:
         self, base: FlowEstimator, *, eps_magnitude_pct: float, eps_angle_deg: float, seed: int
     ) -> None:
         self.base = base
+        self.rho_scale = rho_scale(base)  # the noise leaves rho as the base gives it
         self.name = f"{base.name}+noise(M{eps_magnitude_pct:g}%,A{eps_angle_deg:g}deg)"
         self.eps_m, self.eps_a = eps_magnitude_pct, eps_angle_deg
         self._rng = np.random.default_rng(seed)

@@ -40,6 +40,7 @@ __all__ = [
     "FLOW_BACKENDS",
     "make_flow_estimator",
     "estimate_crop",
+    "rho_scale",
     "warp_by_flow",
     "forward_backward_error",
 ]
@@ -65,6 +66,11 @@ class FlowEstimator(Protocol):
     ``(h, w)`` for the crop's ``(h, w)``. The loop's interactive steps need the flow
     only around the pile (:func:`estimate_crop`) and use it where it exists; without it
     they crop the full-frame :meth:`estimate`.
+
+    An estimator may also set ``rho_scale`` (float, default 1: :func:`rho_scale`): how
+    many of its rho units correspond to one pixel of DIS's forward-backward error. The
+    loop multiplies its fixed rho bounds by it (``NudgeSegConfig.max_flow_uncertainty``
+    and the raised-pixel bound), which were tuned for DIS.
     """
 
     name: str
@@ -72,6 +78,14 @@ class FlowEstimator(Protocol):
     def estimate(self, reference: Frame, moving: Frame) -> FlowResult:
         """Flow from ``reference`` (frame i) to ``moving`` (frame j) and its rho."""
         ...
+
+
+def rho_scale(estimator: FlowEstimator) -> float:
+    """The estimator's ``rho_scale`` (see :class:`FlowEstimator`), 1 if it has none."""
+    value = float(getattr(estimator, "rho_scale", 1.0))
+    if not (np.isfinite(value) and value > 0):
+        raise ValueError(f"flow backend {estimator.name!r} has rho_scale {value}; it must be > 0")
+    return value
 
 
 def estimate_crop(
@@ -409,15 +423,33 @@ def _make_pwc(**kwargs: Any) -> FlowEstimator:
     return PWCFlow(**kwargs)
 
 
+def _make_learned(**kwargs: Any) -> FlowEstimator:
+    # Imported lazily, as the PWC-Net: it needs torch.
+    from nudgeseg.perception.refine import LearnedFlow
+
+    return LearnedFlow(**kwargs)
+
+
+def _make_learned_rho(**kwargs: Any) -> FlowEstimator:
+    from nudgeseg.perception.refine import LearnedFlow
+
+    return LearnedFlow(flow="dis", **kwargs)
+
+
 FLOW_BACKENDS: dict[str, Callable[..., FlowEstimator]] = {
     "dis": _make_dis,
+    "learned": _make_learned,
+    "learned-rho": _make_learned_rho,
     "oracle": _make_oracle,
     "pwc": _make_pwc,
 }
 """Flow backends by name; each factory takes keyword arguments only.
 
 ``"dis"`` accepts ``config=DISConfig(...)`` or the DISConfig fields; ``"oracle"`` requires
-``lookup=`` and raises ``ValueError`` without it; ``"pwc"`` is the compact PWC-Net of
+``lookup=`` and raises ``ValueError`` without it; ``"learned"`` is DIS refined by a
+small network with its learned rho (:mod:`nudgeseg.perception.refine`, keyword arguments
+go to ``LearnedFlow``); ``"learned-rho"`` is DIS's own flow with that network's rho;
+``"pwc"`` is the compact PWC-Net of
 :mod:`nudgeseg.perception.pwc` with the shipped weights (keyword arguments go to
 ``PWCFlow``).
 """

@@ -57,7 +57,7 @@ from nudgeseg.geometry import pixel_rays
 from nudgeseg.perception.belief import BeliefConfig, PileBelief
 from nudgeseg.perception.checks import MIN_OBJECT_AREA_PX
 from nudgeseg.perception.cluster import ClusterConfig, MotionSegmentation
-from nudgeseg.perception.flow import FlowEstimator, FlowResult, estimate_crop
+from nudgeseg.perception.flow import FlowEstimator, FlowResult, estimate_crop, rho_scale
 from nudgeseg.perception.masks import (
     ForwardMap,
     MaskConfig,
@@ -141,8 +141,9 @@ class NudgeSegConfig:
     # so that it moves several objects at once.
     first_nudge_distance_m: float = 0.012  # push length of the first nudge at N_1, metres
     # Addition (None = off, as printed): pixels whose flow uncertainty rho exceeds this
-    # are not clustered, in the flow backend's rho units (pixels of forward-backward
-    # error for DIS; the oracle's rho is 0 or its invalid value). Where a nudge topples
+    # are not clustered, in pixels of DIS's forward-backward error (the oracle's rho is 0
+    # or its invalid value); a backend with other units scales it by its rho_scale
+    # (nudgeseg.perception.flow.rho_scale). Where a nudge topples
     # an object the flow fails and its round trip misses by many pixels: without this
     # bound those pixels become ragged clusters that stay as spurious segments.
     max_flow_uncertainty: float | None = 2.0
@@ -593,7 +594,7 @@ class _Run:
         fr = estimate_crop(self.flow, before, after, box)
         t2 = time.perf_counter()
         bound = cfg.max_flow_uncertainty
-        valid = None if bound is None else fr.uncertainty <= bound
+        valid = None if bound is None else fr.uncertainty <= bound * rho_scale(self.flow)
         motion = self.segmenter.segment(
             np.ascontiguousarray(before.image[crop]),
             np.ascontiguousarray(after.image[crop]),
@@ -846,7 +847,8 @@ class _Run:
                 active_flow.flow,
                 active_flow.uncertainty,
                 min_parallax_px=cfg.belief.raised_parallax_px,
-                max_rho=cfg.max_flow_uncertainty or cfg.belief.raised_parallax_px,
+                max_rho=(cfg.max_flow_uncertainty or cfg.belief.raised_parallax_px)
+                * rho_scale(self.flow),
                 homography_config=cfg.cluster,
             )
         self.belief = PileBelief.empty(pile.hull.shape, cfg.belief, raised=raised)

@@ -1,15 +1,18 @@
 """The ``train-flow`` and ``flow`` sub-commands of the ``nudgeseg`` command line.
 
-``nudgeseg train-flow --out weights.pt --minutes N`` trains the compact PWC-Net on
-simulator pairs (resumable: it continues from ``weights.pt.ckpt``). ``nudgeseg flow A.png
-B.png --method pwc|dis --out DIR`` estimates the flow between any two images and writes
-``flow.npy`` ((H, W, 2) float32, (dx, dy) pixels from A to B), ``uncertainty.npy``
-((H, W) float32) and their colour pictures ``flow.png`` and ``uncertainty.png``.
+``nudgeseg train-flow --out weights.pt --minutes N [--model learned|pwc]`` trains the
+learned flow (DIS refined by a network, :mod:`nudgeseg.perception.refine`) or the
+compact PWC-Net on simulator pairs (resumable: it continues from ``weights.pt.ckpt``).
+``nudgeseg flow A.png B.png --method dis|learned|pwc --out DIR`` estimates the flow
+between any two images and writes ``flow.npy`` ((H, W, 2) float32, (dx, dy) pixels
+from A to B), ``uncertainty.npy`` ((H, W) float32) and their colour pictures
+``flow.png`` and ``uncertainty.png``.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 import typing
 from pathlib import Path
@@ -33,10 +36,10 @@ DIS_PRESETS: tuple[str, ...] = typing.get_args(typing.get_type_hints(DISConfig)[
 
 
 def cmd_train_flow(args: argparse.Namespace) -> int:
-    """Train the PWC-Net (``nudgeseg train-flow``)."""
+    """Train the learned flow or the PWC-Net (``nudgeseg train-flow``)."""
     from nudgeseg import io
     from nudgeseg.sim.gl import require_renderer
-    from nudgeseg.train.train_flow import FlowTrainConfig, checkpoint_path, train_flow
+    from nudgeseg.train.train_flow import checkpoint_path, recipe, train_flow
 
     if not args.minutes > 0:
         raise ValueError(f"--minutes must be > 0, got {args.minutes}")
@@ -47,20 +50,28 @@ def cmd_train_flow(args: argparse.Namespace) -> int:
     if args.cache is not None:
         io.check_output_dir(args.cache, what="--cache")
     require_renderer()
-    kwargs: dict[str, Any] = {"threads": args.threads}
+    base, network = recipe(args.model)
+    kwargs: dict[str, Any] = {}
+    if args.threads is not None:
+        kwargs["threads"] = args.threads
     if args.cache is not None:
         kwargs["cache_dir"] = args.cache
     if args.pairs is not None:
         kwargs["n_pairs"] = args.pairs
     if args.batch_size is not None:
         kwargs["batch_size"] = args.batch_size
-    config = FlowTrainConfig(**kwargs)
+    config = dataclasses.replace(base, **kwargs)
     ckpt = checkpoint_path(args.out)
     if not args.no_resume and ckpt.exists():
         print(f"resuming from {ckpt}", flush=True)
     t0 = time.perf_counter()
     out = train_flow(
-        args.out, args.minutes, config=config, resume=not args.no_resume, seed=args.seed
+        args.out,
+        args.minutes,
+        config=config,
+        network=network,
+        resume=not args.no_resume,
+        seed=args.seed,
     )
     print(f"weights written to {out} ({time.perf_counter() - t0:.0f} s); checkpoint {ckpt}")
     return 0
@@ -73,8 +84,10 @@ def cmd_flow(args: argparse.Namespace) -> int:
     method = str(args.method)
     if method not in FLOW_METHODS:
         raise ValueError(f"unknown flow method {method!r}: choose one of {list(FLOW_METHODS)}")
-    if method != "pwc" and args.weights is not None:
-        raise ValueError(f"--weights applies to --method pwc only, not {method!r}")
+    if method not in ("pwc", "learned", "learned-rho") and args.weights is not None:
+        raise ValueError(
+            f"--weights applies to --method learned, learned-rho or pwc only, not {method!r}"
+        )
     if method != "dis" and args.preset is not None:
         raise ValueError(f"--preset applies to --method dis only, not {method!r}")
     io.check_output_dir(args.out)
@@ -97,6 +110,10 @@ def cmd_flow(args: argparse.Namespace) -> int:
         from nudgeseg.perception.pwc import PWCFlow
 
         estimator = PWCFlow(args.weights)
+    elif method in ("learned", "learned-rho"):
+        from nudgeseg.perception.refine import LearnedFlow
+
+        estimator = LearnedFlow(args.weights, flow="refined" if method == "learned" else "dis")
     else:
         from nudgeseg.perception.flow import DISConfig, DISFlow
 
@@ -122,7 +139,13 @@ def cmd_flow(args: argparse.Namespace) -> int:
 def add_parsers(subparsers: Any) -> None:
     """Add the ``train-flow`` and ``flow`` sub-commands to an argparse ``subparsers``."""
     p = subparsers.add_parser(
-        "train-flow", help="train the PWC-Net flow on simulator pairs (resumable)"
+        "train-flow", help="train the learned flow (or the PWC-Net) on simulator pairs (resumable)"
+    )
+    p.add_argument(
+        "--model",
+        default="learned",
+        choices=("learned", "pwc"),
+        help="learned: DIS refined by a network (default); pwc: the compact PWC-Net",
     )
     p.add_argument("--out", required=True, help="weights file to write, e.g. weights.pt")
     p.add_argument(
@@ -147,8 +170,8 @@ def add_parsers(subparsers: Any) -> None:
     p.add_argument(
         "--threads",
         type=bounded_int("--threads", 1, 1024),
-        default=1,
-        help="torch threads (default 1)",
+        default=None,
+        help="torch threads (default: the model's recipe, 2 for learned, 1 for pwc)",
     )
     p.add_argument(
         "--seed",
@@ -165,7 +188,9 @@ def add_parsers(subparsers: Any) -> None:
     p.add_argument("image_a", help="reference image A (flow goes from A to B)")
     p.add_argument("image_b", help="moving image B, same size as A")
     p.add_argument("--method", default="pwc", choices=FLOW_METHODS, help="flow method")
-    p.add_argument("--weights", default=None, help="PWC-Net weights (default: the shipped ones)")
+    p.add_argument(
+        "--weights", default=None, help="learned or PWC-Net weights (default: the shipped ones)"
+    )
     p.add_argument(
         "--preset",
         default=None,

@@ -43,6 +43,15 @@ from nudgeseg.perception.pwc import (
     normalise_pair,
     save_weights,
 )
+from nudgeseg.perception.refine import (
+    RefineConfig,
+    build_refine_network,
+    dis_flows,
+    half_flow,
+    refine_inputs,
+    refine_loss,
+    save_refine_weights,
+)
 from nudgeseg.train.flow_data import (
     TRAIN_SEED_BASE,
     PairArrays,
@@ -52,7 +61,15 @@ from nudgeseg.train.flow_data import (
     load_cache,
 )
 
-__all__ = ["FlowTrainConfig", "Batch", "make_batch", "train_flow", "checkpoint_path"]
+__all__ = [
+    "FlowTrainConfig",
+    "Batch",
+    "make_batch",
+    "train_flow",
+    "checkpoint_path",
+    "MODELS",
+    "recipe",
+]
 
 
 def _default_cache() -> str:
@@ -82,6 +99,9 @@ class FlowTrainConfig:
     noise_std_max: float = 4.0  # per-frame Gaussian noise std drawn up to this, grey levels
     blur_probability: float = 0.2  # chance of a Gaussian defocus blur of both frames
     blur_sigma_max: float = 1.2  # its largest sigma, pixels
+    # Keep the ground truth of hidden pixels (occluded in frame 1, or leaving the view)
+    # in the loss with this weight (0 = visible pixels only, as the PWC-Net recipe).
+    hidden_weight: float = 0.0
     checkpoint_every_s: float = 120.0  # wall-clock seconds between checkpoints
     threads: int = 1  # torch.set_num_threads for the run
 
@@ -97,11 +117,34 @@ class FlowTrainConfig:
                 f"l1_fraction and flying_fraction must be in [0, 1], got {self.l1_fraction}, "
                 f"{self.flying_fraction}"
             )
+        if not 0.0 <= self.hidden_weight <= 1.0:
+            raise ValueError(f"hidden_weight must be in [0, 1], got {self.hidden_weight}")
         if self.learning_rate <= 0 or self.threads < 1:
             raise ValueError(
                 f"learning_rate and threads must be positive, got {self.learning_rate}, "
                 f"{self.threads}"
             )
+
+
+MODELS: tuple[str, ...] = ("learned", "pwc")
+"""What ``train-flow --model`` trains: the DIS refinement (the learned flow) or the PWC-Net."""
+
+
+def recipe(model: str) -> tuple[FlowTrainConfig, PWCConfig | RefineConfig]:
+    """The training settings and architecture that made the shipped weights of ``model``.
+
+    ``learned`` (docs/flow.md): batches of 8, a fifth FlyingChairs-style pairs, hidden
+    pixels in the loss at full weight (so rho learns occlusion), L1 for the first 30 %
+    of the budget, both cores. ``pwc``: the settings of the PWC-Net's 40-minute run.
+    """
+    if model == "learned":
+        config = FlowTrainConfig(
+            batch_size=8, hidden_weight=1.0, flying_fraction=0.2, l1_fraction=0.3, threads=2
+        )
+        return config, RefineConfig()
+    if model == "pwc":
+        return FlowTrainConfig(), PWCConfig()
+    raise ValueError(f"unknown flow model {model!r}: choose one of {list(MODELS)}")
 
 
 def checkpoint_path(out: str | Path) -> Path:
@@ -119,8 +162,9 @@ class Batch:
 
     image0: NDArray[np.float32]  # (B, H, W) grey levels 0..255
     image1: NDArray[np.float32]  # (B, H, W)
-    flow: NDArray[np.float32]  # (B, H, W, 2) (dx, dy) pixels
-    valid: NDArray[np.float32]  # (B, H, W) 0/1
+    flow: NDArray[np.float32]  # (B, H, W, 2) (dx, dy) pixels (0 where weight is 0)
+    valid: NDArray[np.float32]  # (B, H, W) 0/1: visible at the landing point
+    weight: NDArray[np.float32]  # (B, H, W) loss weight: 1 visible, hidden_weight hidden
 
 
 def _photometric(
@@ -174,7 +218,7 @@ def make_batch(
     """Draw and augment one batch (see the module docstring for the augmentations)."""
     c = config
     cw, ch = c.crop
-    a_s, b_s, f_s, v_s = [], [], [], []
+    a_s, b_s, f_s, v_s, w_s = [], [], [], [], []
     for _ in range(c.batch_size):
         if rng.random() < c.flying_fraction:
             idx = rng.integers(len(data), size=6)
@@ -196,14 +240,120 @@ def make_batch(
         a, b = _photometric(np.ascontiguousarray(a), np.ascontiguousarray(b), rng, c)
         a_s.append(a)
         b_s.append(b)
-        f_s.append(np.where(v[..., None], f, 0.0))
+        known = np.isfinite(f).all(-1)
+        wt = np.where(v, 1.0, np.where(known, c.hidden_weight, 0.0)).astype(np.float32)
+        f_s.append(np.where(wt[..., None] > 0, f, 0.0))
         v_s.append(v)
+        w_s.append(wt)
     return Batch(
         image0=np.stack(a_s).astype(np.float32),
         image1=np.stack(b_s).astype(np.float32),
         flow=np.stack(f_s).astype(np.float32),
         valid=np.stack(v_s).astype(np.float32),
+        weight=np.stack(w_s),
     )
+
+
+# ----------------------------------------------------------------------------- models
+
+
+class _PWCTrainer:
+    """Loss of the compact PWC-Net: Eq. (6) over its levels, then Eq. (7)."""
+
+    kind = "pwc"
+
+    def __init__(self, network: PWCConfig) -> None:
+        self.network = network
+
+    def build(self, seed: int) -> Any:
+        return build_network(self.network, seed=seed)
+
+    def save(self, out: Path, net: Any, meta: dict[str, Any]) -> None:
+        save_weights(out, net, meta=meta)
+
+    def loss(self, net: Any, batch: Batch, l1: bool) -> tuple[Any, float]:
+        import torch
+
+        network = self.network
+        a = torch.from_numpy(batch.image0)[:, None]
+        b = torch.from_numpy(batch.image1)[:, None]
+        flow = torch.from_numpy(batch.flow).permute(0, 3, 1, 2).contiguous()
+        weight = torch.from_numpy(batch.weight)[:, None]
+        o = net(*normalise_pair(a, b))
+        if l1:  # Eq. (6): multi-scale L1 of the flow alone
+            loss = flow.new_zeros(())
+            for f, s, al in zip(o.flows, network.strides, network.alpha, strict=True):
+                t, w = downsample_flow(flow, weight, s)
+                loss = loss + al * (
+                    (t - f).abs().sum(1, keepdim=True) * w
+                ).sum() / w.sum().clamp_min(1e-6)
+        else:  # Eq. (7)
+            loss = multiscale_loss(o, flow, weight, network)
+        with torch.no_grad():
+            valid = torch.from_numpy(batch.valid)[:, None]
+            t4, w4 = downsample_flow(flow, valid, network.strides[0])
+            epe = float(
+                (((t4 - o.flows[0]) ** 2).sum(1, keepdim=True).sqrt() * w4).sum()
+                / w4.sum().clamp_min(1e-6)
+            )
+        return loss, epe
+
+
+class _RefineTrainer:
+    """Loss of the learned DIS refinement: L1 (Eq. 6, one level), then Eq. (7).
+
+    DIS runs on every augmented sample, as it will at inference."""
+
+    kind = "learned"
+
+    def __init__(self, network: RefineConfig) -> None:
+        self.network = network
+
+    def build(self, seed: int) -> Any:
+        return build_refine_network(self.network, seed=seed)
+
+    def save(self, out: Path, net: Any, meta: dict[str, Any]) -> None:
+        save_refine_weights(out, net, meta=meta)
+
+    def loss(self, net: Any, batch: Batch, l1: bool) -> tuple[Any, float]:
+        import torch
+
+        xs, halves = [], []
+        for a, b in zip(batch.image0, batch.image1, strict=True):
+            a8 = np.clip(np.rint(a), 0, 255).astype(np.uint8)
+            b8 = np.clip(np.rint(b), 0, 255).astype(np.uint8)
+            fwd, bwd = dis_flows(a8, b8, self.network)
+            xs.append(refine_inputs(a8, b8, fwd, bwd, self.network))
+            halves.append(half_flow(fwd))
+        x = torch.from_numpy(np.stack(xs))
+        half = torch.from_numpy(np.stack(halves)).permute(0, 3, 1, 2).contiguous()
+        flow = torch.from_numpy(batch.flow).permute(0, 3, 1, 2).contiguous()
+        weight = torch.from_numpy(batch.weight)[:, None]
+        valid = torch.from_numpy(batch.valid)[:, None]
+        pred, rho = net.full(net(x, half))
+        # the flow learns from visible pixels only; hidden ones (weight > 0 there) train
+        # rho alone, through the detached flow, so that rho learns occlusion without the
+        # flow being pulled towards motions no frame shows
+        pred_loss = torch.where(valid > 0, pred, pred.detach())
+        if l1:
+            err = (flow - pred).abs().sum(1, keepdim=True)
+            loss = (err * valid).sum() / valid.sum().clamp_min(1e-6)
+        else:
+            loss = refine_loss(pred_loss, rho, flow, weight, self.network)
+        with torch.no_grad():
+            epe = float(
+                (((flow - pred) ** 2).sum(1, keepdim=True).sqrt() * valid).sum()
+                / valid.sum().clamp_min(1e-6)
+            )
+        return loss, epe
+
+
+def _trainer(network: PWCConfig | RefineConfig) -> _PWCTrainer | _RefineTrainer:
+    if isinstance(network, RefineConfig):
+        return _RefineTrainer(network)
+    if isinstance(network, PWCConfig):
+        return _PWCTrainer(network)
+    raise ValueError(f"network must be a PWCConfig or a RefineConfig, got {type(network).__name__}")
 
 
 # ----------------------------------------------------------------------------- training
@@ -224,7 +374,7 @@ def train_flow(
     minutes: float,
     *,
     config: FlowTrainConfig = FlowTrainConfig(),
-    network: PWCConfig | None = None,
+    network: PWCConfig | RefineConfig | None = None,
     resume: bool = True,
     progress: bool = True,
     seed: int | np.random.Generator | None = 0,
@@ -255,6 +405,7 @@ def train_flow(
     if not minutes > 0:
         raise ValueError(f"minutes must be > 0, got {minutes}")
     network = PWCConfig() if network is None else network
+    trainer = _trainer(network)
     out = Path(out)
     if out.parent and not out.parent.exists():
         raise ValueError(f"the folder of the weights file {out} does not exist")
@@ -272,7 +423,7 @@ def train_flow(
         data = load_cache(cache, limit=config.n_pairs)
     rng = np.random.default_rng(seed)
     torch_seed = int(rng.integers(2**31))
-    net = build_network(network, seed=torch_seed)
+    net = trainer.build(torch_seed)
     opt = torch.optim.Adam(
         net.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay
     )
@@ -283,7 +434,7 @@ def train_flow(
         state = torch.load(ckpt, map_location="cpu", weights_only=False)
         if state["network"] != network.to_dict():
             raise ValueError(
-                f"checkpoint {ckpt} was trained with PWCConfig {state['network']}, not "
+                f"checkpoint {ckpt} was trained with network {state['network']}, not "
                 f"{network.to_dict()}; delete it or pass the same network"
             )
         net.load_state_dict(state["model"])
@@ -296,6 +447,8 @@ def train_flow(
     def meta() -> dict[str, Any]:
         return {
             "trained_by": "nudgeseg train-flow",
+            "model": trainer.kind,
+            "hidden_weight": config.hidden_weight,
             "steps": step,
             "samples": samples,
             "minutes": elapsed / 60.0,
@@ -332,7 +485,7 @@ def train_flow(
             tmp,
         )
         os.replace(tmp, ckpt)
-        save_weights(out, net, meta=meta())
+        trainer.save(out, net, meta())
 
     net.train()
     bar = tqdm(
@@ -348,35 +501,15 @@ def train_flow(
     while elapsed < budget_s:
         t0 = time.perf_counter()
         batch = make_batch(data, rng, config)
-        a = torch.from_numpy(batch.image0)[:, None]
-        b = torch.from_numpy(batch.image1)[:, None]
-        flow = torch.from_numpy(batch.flow).permute(0, 3, 1, 2).contiguous()
-        valid = torch.from_numpy(batch.valid)[:, None]
         frac = elapsed / budget_s
         for g in opt.param_groups:
             g["lr"] = _lr(step, frac, config)
-        im1, im2 = normalise_pair(a, b)
-        o = net(im1, im2)
-        if frac < config.l1_fraction:  # Eq. (6): multi-scale L1 of the flow alone
-            loss = flow.new_zeros(())
-            for f, s, al in zip(o.flows, network.strides, network.alpha, strict=True):
-                t, w = downsample_flow(flow, valid, s)
-                loss = loss + al * (
-                    (t - f).abs().sum(1, keepdim=True) * w
-                ).sum() / w.sum().clamp_min(1e-6)
-        else:  # Eq. (7)
-            loss = multiscale_loss(o, flow, valid, network)
+        loss, epe = trainer.loss(net, batch, frac < config.l1_fraction)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         if config.grad_clip > 0:
             torch.nn.utils.clip_grad_norm_(net.parameters(), config.grad_clip)
         opt.step()
-        with torch.no_grad():
-            t4, w4 = downsample_flow(flow, valid, network.strides[0])
-            epe = float(
-                (((t4 - o.flows[0]) ** 2).sum(1, keepdim=True).sqrt() * w4).sum()
-                / w4.sum().clamp_min(1e-6)
-            )
         step += 1
         samples += config.batch_size
         dt = time.perf_counter() - t0

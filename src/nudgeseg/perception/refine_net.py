@@ -1,0 +1,110 @@
+"""The ``torch.nn`` module of the learned DIS refinement (:mod:`nudgeseg.perception.refine`).
+
+Kept apart so that importing :mod:`nudgeseg.perception.refine` (and the flow registry)
+does not import PyTorch; :func:`nudgeseg.perception.refine.build_refine_network`
+imports this module the first time a network is built.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from torch import nn
+from torch.nn import functional as fn
+
+from nudgeseg.perception.refine import RefineConfig
+
+__all__ = ["RefineNet", "neighbour_offsets"]
+
+
+def _conv(cin: int, cout: int, *, stride: int = 1, dilation: int = 1) -> Any:
+    return nn.Sequential(
+        nn.Conv2d(cin, cout, 3, stride, padding=dilation, dilation=dilation),
+        nn.LeakyReLU(0.1),
+    )
+
+
+def neighbour_offsets(dilations: tuple[int, ...]) -> list[tuple[int, int]]:
+    """The centre and the 8 neighbours at each dilation, ``(dy, dx)`` in stride-2 pixels."""
+    out = [(0, 0)]
+    for d in dilations:
+        out += [(dy * d, dx * d) for dy in (-1, 0, 1) for dx in (-1, 0, 1) if dy or dx]
+    return out
+
+
+class RefineNet(nn.Module):  # type: ignore[misc]
+    """A small U-Net that re-estimates the DIS flow at stride 2, and its rho.
+
+    Encoder at strides 2, 4 and 8 (dilated at 8 for a wide view), decoder with skip
+    connections back to stride 2, where the head gives, per pixel:
+
+    - one logit per neighbour offset (:func:`neighbour_offsets`: the pixel and its 8
+      neighbours at each of ``config.dilations``); the flow is the softmax-weighted
+      mean of the DIS flow at those neighbours (a convex combination: it can only
+      choose and blend flows DIS found nearby, e.g. the flow of the correct side of a
+      motion boundary, or smooth DIS's patch noise), plus
+    - a small residual (dx, dy) in pixels, and
+    - two rho logits (Eq. 7).
+
+    Input height and width must be multiples of 8.
+    """
+
+    def __init__(self, config: RefineConfig) -> None:
+        super().__init__()
+        self.config = config
+        c1, c2, c3 = config.channels
+        cin = config.input_channels
+        self.offsets = neighbour_offsets(config.dilations)
+        self.pad = max(config.dilations)
+        self.enc1 = _conv(cin, c1, stride=2)
+        self.enc2 = nn.Sequential(_conv(c1, c2, stride=2), _conv(c2, c2))
+        self.enc3 = nn.Sequential(
+            _conv(c2, c3, stride=2), _conv(c3, c3, dilation=2), _conv(c3, c3, dilation=4)
+        )
+        self.dec2 = _conv(c3 + c2, c2)
+        # a 1x1 mix then one 3x3 at stride 2: a 3x3 on the concatenation cost 3.7 ms of
+        # the 9.4 ms of a 256x336 crop
+        self.dec1 = nn.Sequential(nn.Conv2d(c2 + c1, c1, 1), nn.LeakyReLU(0.1), _conv(c1, c1))
+        self.head = nn.Conv2d(c1, len(self.offsets) + 4, 1)
+        for m in self.modules():
+            if isinstance(m, nn.Conv2d) and m.bias is not None:
+                nn.init.kaiming_normal_(m.weight, a=0.1, nonlinearity="leaky_relu")
+                nn.init.zeros_(m.bias)
+        # start as DIS: all weight on the pixel itself, no residual, rho at DIS's error
+        with torch.no_grad():
+            self.head.weight.mul_(0.01)
+            assert self.head.bias is not None
+            self.head.bias[0] = 8.0  # e^8 / (e^8 + 32): 99 % on the pixel itself
+            self.head.bias[-2:].fill_(config.initial_rho)
+
+    def forward(self, x: torch.Tensor, flow: torch.Tensor) -> torch.Tensor:
+        """Inputs (B, C, H, W) and the DIS flow at stride 2 (B, 2, H / 2, W / 2), in
+        full-resolution pixels -> (B, 4, H / 2, W / 2): the refined flow (full-resolution
+        pixels) and the two rho logits, at stride 2. :meth:`full` upsamples it."""
+        a = self.enc1(x)
+        b = self.enc2(a)
+        c = self.enc3(b)
+        b = self.dec2(torch.cat([fn.interpolate(c, scale_factor=2.0, mode="nearest"), b], 1))
+        a = self.dec1(torch.cat([fn.interpolate(b, scale_factor=2.0, mode="nearest"), a], 1))
+        out = self.head(a)
+        k = len(self.offsets)
+        # softmax over the offsets; by hand, as torch.softmax along the channels of this
+        # slice took 1.2 ms of a 256x336 crop. Logits are capped so exp cannot overflow.
+        w = torch.exp(out[:, :k].clamp(max=30.0))
+        w = w / w.sum(1, keepdim=True)
+        h, wd = flow.shape[2:]
+        p = self.pad
+        fp = fn.pad(flow, (p, p, p, p), mode="replicate")
+        mixed = w[:, :1] * flow
+        for i, (dy, dx) in enumerate(self.offsets[1:], 1):
+            mixed = mixed + w[:, i : i + 1] * fp[:, :, p + dy : p + dy + h, p + dx : p + dx + wd]
+        refined = mixed + out[:, k : k + 2] * self.config.correction_scale
+        return torch.cat([refined, out[:, k + 2 :]], 1)
+
+    @staticmethod
+    def full(out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The stride-2 output upsampled bilinearly to full resolution, split into
+        (flow (B, 2, H, W) px, rho logits (B, 2, H, W))."""
+        up = fn.interpolate(out, scale_factor=2.0, mode="bilinear", align_corners=False)
+        return up[:, :2], up[:, 2:]
