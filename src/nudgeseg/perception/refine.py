@@ -300,7 +300,9 @@ class LearnedFlow(ImageFlowEstimator):
     name = "learned"
     # rho here is a predicted L1 end-point error, high over the whole of a moving
     # object's rim where DIS's forward-backward error is high on its occluded band only;
-    # the loop's rho bounds (tuned for DIS) are scaled by this. TUNED below.
+    # the loop's rho bounds (tuned for DIS) are scaled by this. Chosen on Rocks tuning
+    # seeds (docs/flow.md): x1 ended every trial on the nudge budget; x1.5 and x4 scored
+    # lower than x2.5 on seeds 0-29.
     rho_scale = 2.5
 
     def __init__(
