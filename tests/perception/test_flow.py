@@ -5,6 +5,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
+from images import texture, translated
 
 from nudgeseg.geometry import CameraIntrinsics
 from nudgeseg.perception.checks import (
@@ -31,20 +32,6 @@ from nudgeseg.perception.flow import (
 from nudgeseg.robot.interface import Frame
 
 H, W = 240, 320
-
-
-def texture(rng: np.random.Generator, shape: tuple[int, int], sigma: float = 2.0) -> np.ndarray:
-    t = cv2.GaussianBlur(rng.random(shape).astype(np.float32), (0, 0), sigma)
-    t = (t - t.min()) / (t.max() - t.min())
-    return (255 * t).astype(np.uint8)
-
-
-def translated(img: np.ndarray, dx: float, dy: float) -> np.ndarray:
-    """``img`` content moved by (dx, dy): out(x + d) = img(x)."""
-    m = np.float32([[1, 0, dx], [0, 1, dy]])
-    return cv2.warpAffine(
-        img, m, img.shape[::-1], flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT
-    )
 
 
 def moving_disc(seed: int = 0, shift: tuple[int, int] = (6, 2), radius: int = 40):

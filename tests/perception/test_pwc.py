@@ -7,11 +7,13 @@ import subprocess
 import sys
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pytest
+from images import softplus as sp
+from images import texture, translated
 
 torch = pytest.importorskip("torch", reason="the PWC-Net backend needs torch==2.13.0")
+
 
 from nudgeseg.geometry import CameraIntrinsics  # noqa: E402
 from nudgeseg.perception.flow import FlowEstimator  # noqa: E402
@@ -45,26 +47,6 @@ TINY = PWCConfig(
     context_dilations=(1, 2),
     alpha=(1.0, 0.5, 0.25),
 )
-
-
-def sp(x: float) -> float:
-    """softplus, by hand."""
-    return math.log(1.0 + math.exp(x))
-
-
-def texture(seed: int, shape: tuple[int, int], sigma: float = 2.0) -> np.ndarray:
-    rng = np.random.default_rng(seed)
-    t = cv2.GaussianBlur(rng.random(shape).astype(np.float32), (0, 0), sigma)
-    t = (t - t.min()) / (t.max() - t.min())
-    return (255 * t).astype(np.uint8)
-
-
-def translated(img: np.ndarray, dx: float, dy: float) -> np.ndarray:
-    """``img`` content moved by (dx, dy): out(x + d) = img(x)."""
-    m = np.float32([[1, 0, dx], [0, 1, dy]])
-    return cv2.warpAffine(
-        img, m, img.shape[::-1], flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT
-    )
 
 
 @pytest.fixture(scope="module")

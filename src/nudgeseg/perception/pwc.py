@@ -46,7 +46,7 @@ from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 from types import SimpleNamespace
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -56,6 +56,8 @@ from nudgeseg.perception.flow import FlowResult, ImageFlowEstimator
 
 if TYPE_CHECKING:
     import torch
+
+_C = TypeVar("_C")
 
 __all__ = [
     "PWCConfig",
@@ -159,21 +161,30 @@ class PWCConfig:
 
     def to_dict(self) -> dict[str, Any]:
         """Plain ``dict`` of lists and numbers (stored in weights files)."""
-        return {
-            k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()
-        }
+        return config_to_dict(self)
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> PWCConfig:
         """Inverse of :meth:`to_dict`; unknown keys raise ``ValueError``."""
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(values) - names)
-        if unknown:
-            raise ValueError(f"unknown PWCConfig fields {unknown}")
-        kwargs: dict[str, Any] = {
-            k: tuple(v) if isinstance(v, list) else v for k, v in values.items()
-        }
-        return cls(**kwargs)
+        return config_from_dict(cls, values)
+
+
+def config_to_dict(config: Any) -> dict[str, Any]:
+    """A frozen config dataclass as a plain ``dict`` (tuples as lists), for weights files."""
+    return {
+        k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(config).items()
+    }
+
+
+def config_from_dict(cls: type[_C], values: dict[str, Any]) -> _C:
+    """Inverse of :func:`config_to_dict` for the dataclass ``cls``; unknown keys raise
+    ``ValueError`` naming them."""
+    names = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    unknown = sorted(set(values) - names)
+    if unknown:
+        raise ValueError(f"unknown {cls.__name__} fields {unknown}")
+    kwargs: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}
+    return cls(**kwargs)
 
 
 @dataclass(frozen=True)

@@ -33,7 +33,6 @@ PyTorch is imported lazily, so that the classical backends work without it.
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 from dataclasses import dataclass
 from importlib import resources
@@ -56,6 +55,8 @@ from nudgeseg.perception.pwc import (
     WeightsError,
     _plain,
     _torch,
+    config_from_dict,
+    config_to_dict,
     heteroscedastic_loss,
     load_checked_state,
     read_weights_blob,
@@ -131,21 +132,12 @@ class RefineConfig:
 
     def to_dict(self) -> dict[str, Any]:
         """Plain ``dict`` (stored in weights files)."""
-        return {
-            k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()
-        }
+        return config_to_dict(self)
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> RefineConfig:
         """Inverse of :meth:`to_dict`; unknown keys raise ``ValueError``."""
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(values) - names)
-        if unknown:
-            raise ValueError(f"unknown RefineConfig fields {unknown}")
-        kwargs: dict[str, Any] = {
-            k: tuple(v) if isinstance(v, list) else v for k, v in values.items()
-        }
-        return cls(**kwargs)
+        return config_from_dict(cls, values)
 
 
 def refine_inputs(

@@ -257,6 +257,16 @@ def make_batch(
 # ----------------------------------------------------------------------------- models
 
 
+def _weighted_mean(per_px: Any, weight: Any) -> Any:
+    """``sum(per_px * weight) / sum(weight)`` over a batch: (B, C, H, W) and (B, 1, H, W)."""
+    return (per_px.sum(1, keepdim=True) * weight).sum() / weight.sum().clamp_min(1e-6)
+
+
+def _epe(flow: Any, pred: Any, weight: Any) -> float:
+    """Mean end-point error of ``pred`` against ``flow`` over ``weight``, pixels."""
+    return float(_weighted_mean(((flow - pred) ** 2).sum(1, keepdim=True).sqrt(), weight))
+
+
 class _PWCTrainer:
     """Loss of the compact PWC-Net: Eq. (6) over its levels, then Eq. (7)."""
 
@@ -284,18 +294,13 @@ class _PWCTrainer:
             loss = flow.new_zeros(())
             for f, s, al in zip(o.flows, network.strides, network.alpha, strict=True):
                 t, w = downsample_flow(flow, weight, s)
-                loss = loss + al * (
-                    (t - f).abs().sum(1, keepdim=True) * w
-                ).sum() / w.sum().clamp_min(1e-6)
+                loss = loss + al * _weighted_mean((t - f).abs(), w)
         else:  # Eq. (7)
             loss = multiscale_loss(o, flow, weight, network)
         with torch.no_grad():
             valid = torch.from_numpy(batch.valid)[:, None]
             t4, w4 = downsample_flow(flow, valid, network.strides[0])
-            epe = float(
-                (((t4 - o.flows[0]) ** 2).sum(1, keepdim=True).sqrt() * w4).sum()
-                / w4.sum().clamp_min(1e-6)
-            )
+            epe = _epe(t4, o.flows[0], w4)
         return loss, epe
 
 
@@ -336,15 +341,11 @@ class _RefineTrainer:
         # flow being pulled towards motions no frame shows
         pred_loss = torch.where(valid > 0, pred, pred.detach())
         if l1:
-            err = (flow - pred).abs().sum(1, keepdim=True)
-            loss = (err * valid).sum() / valid.sum().clamp_min(1e-6)
+            loss = _weighted_mean((flow - pred).abs(), valid)
         else:
             loss = refine_loss(pred_loss, rho, flow, weight, self.network)
         with torch.no_grad():
-            epe = float(
-                (((flow - pred) ** 2).sum(1, keepdim=True).sqrt() * valid).sum()
-                / valid.sum().clamp_min(1e-6)
-            )
+            epe = _epe(flow, pred, valid)
         return loss, epe
 
 
