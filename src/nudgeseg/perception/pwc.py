@@ -79,6 +79,7 @@ __all__ = [
     "load_weights",
     "save_weights",
     "read_weights_blob",
+    "write_weights_blob",
     "load_checked_state",
 ]
 
@@ -433,13 +434,25 @@ def save_weights(
     path: str | Path, net: torch.nn.Module, *, meta: dict[str, Any] | None = None
 ) -> Path:
     """Write ``net``'s weights, its :class:`PWCConfig` and ``meta`` (plain values) atomically."""
+    return write_weights_blob(path, WEIGHTS_FORMAT, _config_of(net).to_dict(), net, meta)
+
+
+def write_weights_blob(
+    path: str | Path,
+    format_tag: str,
+    config: dict[str, Any],
+    net: torch.nn.Module,
+    meta: dict[str, Any] | None,
+) -> Path:
+    """Write a NudgeSeg weights file atomically: ``format``, the network's ``config``
+    dict, its tensors (CPU copies) and ``meta`` (as plain values)."""
     import os
 
     torch = _torch()
     p = Path(path)
     blob = {
-        "format": WEIGHTS_FORMAT,
-        "config": _config_of(net).to_dict(),
+        "format": format_tag,
+        "config": config,
         "state_dict": {k: v.detach().cpu().clone() for k, v in net.state_dict().items()},
         "meta": _plain(dict(meta or {})),
     }

@@ -53,13 +53,13 @@ from nudgeseg.perception.flow import (
 )
 from nudgeseg.perception.pwc import (
     WeightsError,
-    _plain,
     _torch,
     config_from_dict,
     config_to_dict,
     heteroscedastic_loss,
     load_checked_state,
     read_weights_blob,
+    write_weights_blob,
 )
 
 if TYPE_CHECKING:
@@ -233,23 +233,10 @@ def save_refine_weights(
     path: str | Path, net: torch.nn.Module, *, meta: dict[str, Any] | None = None
 ) -> Path:
     """Write ``net``'s weights, its :class:`RefineConfig` and ``meta`` atomically."""
-    import os
-
-    torch = _torch()
     cfg = getattr(net, "config", None)
     if not isinstance(cfg, RefineConfig):
         raise ValueError(f"expected a network of build_refine_network, got {type(net).__name__}")
-    p = Path(path)
-    blob = {
-        "format": REFINE_FORMAT,
-        "config": cfg.to_dict(),
-        "state_dict": {k: v.detach().cpu().clone() for k, v in net.state_dict().items()},
-        "meta": _plain(dict(meta or {})),
-    }
-    tmp = p.with_name(p.name + ".tmp")
-    torch.save(blob, tmp)
-    os.replace(tmp, p)
-    return p
+    return write_weights_blob(path, REFINE_FORMAT, cfg.to_dict(), net, meta)
 
 
 def load_refine_weights(path: str | Path | None = None) -> tuple[torch.nn.Module, dict[str, Any]]:
