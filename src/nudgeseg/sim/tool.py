@@ -85,13 +85,13 @@ class PIDServo:
     def __init__(self, world: TabletopWorld, config: ToolConfig, rng: np.random.Generator):
         config.validate()
         self.world, self.config = world, config
-        self._integral = np.zeros(3)
+        self._integral = [0.0, 0.0, 0.0]
         self._phase = rng.uniform(0, 2 * np.pi, size=(3, 3))
         self._freq = config.hover_frequency_hz * rng.uniform(0.6, 1.6, size=(3, 3))
 
     def reset(self) -> None:
         """Forget the integral term (after a transit)."""
-        self._integral[:] = 0.0
+        self._integral = [0.0, 0.0, 0.0]
 
     def _disturbance(self, t: float) -> NDArray[np.float64]:
         a = self.config.hover_amplitude_m
@@ -99,19 +99,24 @@ class PIDServo:
             return np.zeros(3)
         return a / 3.0 * np.sin(2 * np.pi * self._freq * t + self._phase).sum(axis=1)
 
-    def step_towards(self, target: NDArray[np.float64]) -> None:
+    def step_towards(self, target: NDArray[np.float64] | list[float]) -> None:
         """One physics step of the PID law towards set-point ``target`` (3,)."""
         w, cfg = self.world, self.config
         dt = w.config.timestep_s
-        e = target - w.tool_tip()
         if cfg.hover_amplitude_m > 0:
-            e = target + self._disturbance(w.time) - w.tool_tip()
-        # np.minimum/np.maximum rather than np.clip: the same values, a third of the
-        # time, and this runs once per physics step (~4000 per nudge).
-        self._integral = np.minimum(np.maximum(self._integral + e * dt, -0.01), 0.01)
-        f = cfg.kp * e + cfg.ki * self._integral - cfg.kd * w.tool_velocity()
-        limit = cfg.force_limit_n
-        w.set_tool_force(np.minimum(np.maximum(f, -limit), limit))
+            target = (np.asarray(target) + self._disturbance(w.time)).tolist()
+        # This runs once per physics step (~4000 per nudge), so the law is written on
+        # Python floats, axis by axis: the same IEEE operations in the same order as the
+        # array form (e = target - tip; I = clip(I + e dt, +-0.01); f = kp e + ki I - kd v;
+        # clip(f, +-limit)), at a fifth of the time of numpy on 3-vectors.
+        tip, vel = w.tool_state()
+        kp, ki, kd, limit = cfg.kp, cfg.ki, cfg.kd, cfg.force_limit_n
+        integral, force = self._integral, [0.0, 0.0, 0.0]
+        for k in range(3):
+            e = target[k] - tip[k]
+            integral[k] = min(max(integral[k] + e * dt, -0.01), 0.01)
+            force[k] = min(max(kp * e + ki * integral[k] - kd * vel[k], -limit), limit)
+        w.set_tool_force(force)
         w.step()
 
     def track(self, path: NDArray[np.float64]) -> float:
@@ -119,14 +124,15 @@ class PIDServo:
         for ``settle_s``. Returns the RMS tracking error along the path."""
         w, cfg = self.world, self.config
         hold = int(round(cfg.settle_s / w.config.timestep_s))
-        errs = []
-        for target in path:
+        targets = path.tolist()
+        tips = []
+        for target in targets:
             self.step_towards(target)
-            errs.append(float(np.linalg.norm(target - w.tool_tip())))
+            tips.append(w.tool_state()[0])
         for _ in range(hold):
-            self.step_towards(path[-1])
+            self.step_towards(targets[-1])
         w.set_tool_force(np.zeros(3))
-        return float(np.sqrt(np.mean(np.square(errs)))) if errs else 0.0
+        return _rms_distance(path, tips)
 
     def push(
         self, start: NDArray[np.float64], d: NDArray[np.float64], distance_m: float
@@ -138,18 +144,29 @@ class PIDServo:
         w, cfg = self.world, self.config
         step = cfg.speed_m_s * w.config.timestep_s
         travel_end = cfg.max_approach_m + distance_m
-        s, touched, errs, s_contact = 0.0, False, [], 0.0
+        s, touched, s_contact = 0.0, False, 0.0
+        (x0, y0, z0), (dx, dy, dz) = start.tolist(), d.tolist()
+        targets, tips = [], []
         while s < travel_end:
             s = min(s + step, travel_end)
-            target = start + s * d
+            target = [x0 + s * dx, y0 + s * dy, z0 + s * dz]
             self.step_towards(target)
-            errs.append(float(np.linalg.norm(target - w.tool_tip())))
+            targets.append(target)
+            tips.append(w.tool_state()[0])
             if not touched and w.tool_in_contact():
                 touched, s_contact = True, s
                 travel_end = min(travel_end, s + distance_m)
         self.track((start + s * d)[None])
         pushed = s - s_contact if touched else 0.0
-        return float(np.sqrt(np.mean(np.square(errs)))), touched, pushed
+        return _rms_distance(np.asarray(targets), tips), touched, pushed
+
+
+def _rms_distance(targets: NDArray[np.float64], tips: list[list[float]]) -> float:
+    """RMS of the distances between set-points ``targets`` (N, 3) and tips; 0 if none."""
+    if not tips:
+        return 0.0
+    err = targets.reshape(-1, 3) - np.asarray(tips)
+    return float(np.sqrt(np.mean(np.sum(err * err, axis=1))))
 
 
 def _line(

@@ -312,6 +312,14 @@ def build_spec(groups: list[ObjectGroup], config: WorldConfig) -> mujoco.MjSpec:
     return spec
 
 
+def _as_slice(index: NDArray[np.intp]) -> slice | NDArray[np.intp]:
+    """``index`` as a slice if it is a run of consecutive integers, else itself."""
+    first = int(index[0])
+    if np.array_equal(index, np.arange(first, first + len(index))):
+        return slice(first, first + len(index))
+    return index
+
+
 def _quat_mul(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
     out = np.empty(4)
     mujoco.mju_mulQuat(out, a, b)
@@ -380,6 +388,11 @@ class TabletopWorld:
         self._tool_dof = np.array([m.jnt_dofadr[m.joint(f"tool_{a}").id] for a in "xyz"])
         self._tool_act = np.array([m.actuator(f"tool_motor_{a}").id for a in "xyz"])
         self._tool_geom = m.geom("tool_probe").id
+        # The servo reads and writes the tool's three axes every physics step: slices when
+        # the axes are contiguous (they are, as built here) are the cheapest to index.
+        self._tool_q = _as_slice(self._tool_qpos)
+        self._tool_v = _as_slice(self._tool_dof)
+        self._tool_u = _as_slice(self._tool_act)
         self._cam_id = m.camera("view").id
         self._rig = int(m.body_mocapid[m.body("camera_rig").id])
         # geom id -> instance label (0 for table, tool, anything else)
@@ -446,9 +459,14 @@ class TabletopWorld:
         """Tool tip velocity ``(3,)``, m/s."""
         return self.data.qvel[self._tool_dof].copy()
 
-    def set_tool_force(self, force: NDArray[np.float64]) -> None:
+    def tool_state(self) -> tuple[list[float], list[float]]:
+        """Tool tip position (m) and velocity (m/s) as two lists of three floats: the
+        servo's per-step read, without the arrays :meth:`tool_tip` builds."""
+        return self.data.qpos[self._tool_q].tolist(), self.data.qvel[self._tool_v].tolist()
+
+    def set_tool_force(self, force: NDArray[np.float64] | list[float]) -> None:
         """Command the tool motors with a world-frame force ``(3,)``, newtons."""
-        self.data.ctrl[self._tool_act] = force
+        self.data.ctrl[self._tool_u] = force
 
     def place_tool(self, position: NDArray[np.float64]) -> None:
         """Put the tool tip at ``position`` at rest (transit through free space)."""
@@ -463,9 +481,9 @@ class TabletopWorld:
 
     def tool_in_contact(self) -> bool:
         """Whether the tool touches any object now."""
-        c = self.data.contact[: self.data.ncon]
-        g = self._tool_geom
-        return bool(np.any((c.geom1 == g) | (c.geom2 == g)))
+        if self.data.ncon == 0:  # the common case, asked every step of a push
+            return False
+        return bool(np.any(self.data.contact.geom == self._tool_geom))
 
     def step(self, n: int = 1) -> None:
         """Advance physics by ``n`` steps."""
