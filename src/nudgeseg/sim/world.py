@@ -8,6 +8,7 @@ tool tip, the camera) so that no caller indexes ``qpos`` by hand.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
 from dataclasses import dataclass, field
 
@@ -216,6 +217,17 @@ def _add_part_geoms(spec: mujoco.MjSpec, body: mujoco.MjsBody, part: ObjectPart,
         geom.rgba = list(part.rgba)
 
 
+_TABLE_TEXTURE_SIZE = 1024
+
+
+@functools.lru_cache(maxsize=4)
+def _table_texture_bytes(seed: int) -> bytes:
+    """The RGB texels of the table top of ``seed``, made once per process: every scene of
+    an evaluation has the same table, and making it costs 0.15 s."""
+    rgb = procedural.table_texture(seed, size=_TABLE_TEXTURE_SIZE)
+    return np.ascontiguousarray(rgb).tobytes()
+
+
 def build_spec(groups: list[ObjectGroup], config: WorldConfig) -> mujoco.MjSpec:
     """The MuJoCo model of table, light, camera, tool and the given object groups."""
     spec = mujoco.MjSpec()
@@ -241,15 +253,14 @@ def build_spec(groups: list[ObjectGroup], config: WorldConfig) -> mujoco.MjSpec:
     spec.stat.extent = 1.0
     spec.stat.center = [0.0, 0.0, 0.0]
 
-    table_rgb = procedural.table_texture(config.table_texture_seed, size=1024)
     tex = spec.add_texture(
         name="table_tex",
         type=mujoco.mjtTexture.mjTEXTURE_2D,
-        width=table_rgb.shape[1],
-        height=table_rgb.shape[0],
+        width=_TABLE_TEXTURE_SIZE,
+        height=_TABLE_TEXTURE_SIZE,
         nchannel=3,
     )
-    tex.data = np.ascontiguousarray(table_rgb).tobytes()
+    tex.data = _table_texture_bytes(config.table_texture_seed)
     mat = spec.add_material(name="table_mat", texuniform=True, texrepeat=[1.0, 1.0], specular=0.0)
     mat.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = "table_tex"
     h = config.table_half_size_m
