@@ -427,9 +427,19 @@ def test_a_segment_that_stayed_while_its_neighbour_moved_never_merges_with_it() 
         SegmentEvent(label=1, action="updated", parents=(1,), cluster=1, area=1600),
         SegmentEvent(label=2, action="created", parents=(), cluster=2, area=1600),
     )
-    r2, ev2 = merge_by_motion(Refinement(_labels(a, b), events), together, evidence=ev, config=CFG)
+    unweighed = dataclasses.replace(CFG, weigh_evidence=False)
+    r2, ev2 = merge_by_motion(
+        Refinement(_labels(a, b), events), together, evidence=ev, config=unweighed
+    )
     assert r2.labels.max() == 2
-    assert ev2.history == {1: (1, 1), 2: (0, 1)} and ev2.is_distinct(1, 2)
+    assert ev2.history == {1: (1, 1), 2: (masks.ASSUMED_STAYED, 1)} and ev2.is_distinct(1, 2)
+    # Weighed, b's "stayed" in nudge 1 is an assumption (its pixels may have moved unseen):
+    # weak evidence, which this one-body nudge outvotes at weight 0.5 but not at 1.
+    r2, _ = merge_by_motion(Refinement(_labels(a, b), events), together, evidence=ev, config=CFG)
+    assert r2.labels.max() == 1
+    firm = dataclasses.replace(CFG, assumed_apart_weight=1.0)
+    r2, _ = merge_by_motion(Refinement(_labels(a, b), events), together, evidence=ev, config=firm)
+    assert r2.labels.max() == 2
     # Two established segments with no such record merge when they move as one; with
     # merge_new_only they are left alone.
     kept = tuple(dataclasses.replace(e, action="updated", parents=(e.label,)) for e in events)
@@ -445,6 +455,53 @@ def test_a_segment_that_stayed_while_its_neighbour_moved_never_merges_with_it() 
     assert out.labels.max() == 2
 
 
+def _split_events(*labels: int) -> tuple[SegmentEvent, ...]:
+    return tuple(
+        SegmentEvent(label=k, action="split", parents=(k,), cluster=k, area=1600) for k in labels
+    )
+
+
+def test_weighed_evidence_a_marginal_gap_is_outvoted_a_large_one_is_not() -> None:
+    a, b = _box(20, 60, 20, 60), _box(20, 60, 60, 100)
+    together = np.zeros((H, W, 2), np.float32)
+    together[a | b] = (5.0, 1.0)
+    # Tolerance 1.5 + 0.15 * 6 = 2.4 px: a gap of 2.8 px is just above it (weak), one of
+    # 6.3 px is above twice it (strong).
+    for b_flow, merges in (((3.2, 0.0), True), ((0.5, 3.0), False)):
+        flow = np.zeros((H, W, 2), np.float32)
+        flow[a] = (6.0, 0.0)
+        flow[b] = b_flow
+        step1, ev = merge_by_motion(_created(_labels(a, b)), flow, config=CFG)
+        assert step1.labels.max() == 2
+        assert ev.is_distinct(1, 2)  # either way they were seen to move differently
+        assert ((1, 2) in ev.distinct) is not merges  # only the large gap is strong
+        step2, ev2 = merge_by_motion(
+            Refinement(step1.labels, _split_events(1, 2)), together, evidence=ev, config=CFG
+        )
+        assert bool(step2.labels.max() == 1) is merges
+        if not merges:
+            assert ev2.same == {(1, 2): 1}  # the one-body nudge was counted, and overruled
+    # Unweighed, the marginal gap vetoes for good, as before.
+    unweighed = dataclasses.replace(CFG, weigh_evidence=False)
+    flow = np.zeros((H, W, 2), np.float32)
+    flow[a], flow[b] = (6.0, 0.0), (3.2, 0.0)
+    step1, ev = merge_by_motion(_created(_labels(a, b)), flow, config=unweighed)
+    step2, _ = merge_by_motion(
+        Refinement(step1.labels, _split_events(1, 2)), together, evidence=ev, config=unweighed
+    )
+    assert step2.labels.max() == 2
+
+
+def test_weak_evidence_outweighs_as_many_one_body_nudges() -> None:
+    ev = MotionEvidence(apart={(1, 2): 1.0}, same={(1, 2): 1}, history={1: (1,), 2: (1,)})
+    assert ev.blocks_merge(1, 2)  # a tie keeps them apart
+    ev.same[(1, 2)] = 2
+    assert not ev.blocks_merge(2, 1)
+    # An observed "stayed" against "moved" is strong whatever the votes.
+    ev.history[2] = (0,)
+    assert ev.blocks_merge(1, 2)
+
+
 def test_motion_evidence_follows_the_parents() -> None:
     ev = MotionEvidence({(1, 2)})
     events = [
@@ -455,6 +512,9 @@ def test_motion_evidence_follows_the_parents() -> None:
     carried = ev.carried(events)
     assert carried.is_distinct(1, 2) and carried.is_distinct(2, 1)
     assert not carried.is_distinct(1, 3) and not carried.is_distinct(2, 3)
+    # The weighed tallies come along the same way; a segment without parents has none.
+    tallies = MotionEvidence(apart={(1, 2): 0.3}, same={(1, 2): 1}).carried(events)
+    assert tallies.apart == {(1, 2): 0.3} and tallies.same == {(1, 2): 1}
 
 
 def test_regularize_fills_holes_drops_specks_and_keeps_order() -> None:

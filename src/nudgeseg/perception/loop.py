@@ -363,6 +363,13 @@ ADDITIONS: dict[str, Addition] = _additions(
         "neighbours that moved as one body and were never seen apart are merged",
     ),
     Addition(
+        "weighed-merge",
+        "Algorithm 1",
+        "masks.weigh_evidence",
+        False,
+        "only strong evidence of two bodies vetoes a merge; one-body nudges outvote weak",
+    ),
+    Addition(
         "explore-policy",
         "II-B-1",
         "policy.kind",

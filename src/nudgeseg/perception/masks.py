@@ -140,6 +140,16 @@ class MaskConfig:
     same_gap_px: float = 0.75  # motion gap across the shared edge at most this -> one body, px
     distinct_gap_px: float = 1.5  # gap above distinct_gap_px + distinct_gap_rel * |motion|
     distinct_gap_rel: float = 0.15  # -> the two moved apart (never merged again)
+    # Weighed evidence (not in the paper, beyond the merge addition): a gap above the
+    # tolerance vetoes a merge for good only if it exceeds it by distinct_strong_factor;
+    # a smaller excess, and "moved" against the assumed "stayed" of a segment born
+    # later, are weak evidence of two bodies, which one-body nudges (gap <= same_gap_px)
+    # outvote. False: every gap above the tolerance and every differing state vetoes.
+    weigh_evidence: bool = True
+    distinct_strong_factor: float = 2.0
+    # Weak evidence of two bodies that one "moved" against an "assumed stayed" gives, in
+    # one-body nudges: 0.5 lets one nudge that showed one body outvote it.
+    assumed_apart_weight: float = 0.5
     adjacency_px: int = 3  # segments closer than this are neighbours, px
     # Shape regularisation of every refined segment, :func:`regularize` (not in the paper).
     regularize: bool = True  # False: regularize() returns its input (as in the paper)
@@ -160,6 +170,12 @@ class MaskConfig:
             raise ValueError("open_radius_px and close_radius_px must be >= 0")
         if self.same_motion_px < 0 or self.same_motion_rel < 0:
             raise ValueError("same_motion_px and same_motion_rel must be >= 0")
+        if not self.assumed_apart_weight >= 0.0:
+            raise ValueError(f"assumed_apart_weight must be >= 0, got {self.assumed_apart_weight}")
+        if not self.distinct_strong_factor > 1.0:
+            raise ValueError(
+                f"distinct_strong_factor must be > 1, got {self.distinct_strong_factor}"
+            )
 
 
 @dataclass(frozen=True)
@@ -861,21 +877,52 @@ class MotionEvidence:
       each nudge so far. A segment that stayed while its neighbour moved was seen apart
       from it even if they were not neighbours then, or if one of them was no segment
       yet: a new segment comes from pixels that no earlier nudge had moved (they would
-      have been clustered), so its history is "stayed" up to its birth.
+      have been clustered), so its history is "stayed" up to its birth. That is an
+      assumption, not an observation (a weakly textured part of a pushed object moves
+      unseen and becomes a segment later), so it is recorded as ``ASSUMED_STAYED`` (2).
+
+    With weighed evidence (``MaskConfig.weigh_evidence``) two further tallies per pair:
+    ``apart``, the weak evidence of two bodies (gaps a little above the tolerance,
+    "moved" against "assumed stayed"), and ``same``, the nudges that showed one body.
+    ``distinct`` then holds only the strong evidence.
     """
 
     distinct: set[tuple[int, int]] = field(default_factory=set)  # (a, b) labels, a < b
     history: dict[int, tuple[int, ...]] = field(default_factory=dict)  # label -> states
     n_nudges: int = 0  # nudges recorded in every history
+    apart: dict[tuple[int, int], float] = field(default_factory=dict)  # weak, summed
+    same: dict[tuple[int, int], int] = field(default_factory=dict)  # one-body nudges
 
     def is_distinct(self, a: int, b: int) -> bool:
-        """Whether segments ``a`` and ``b`` were ever seen to move differently."""
-        if (min(a, b), max(a, b)) in self.distinct:
+        """Whether segments ``a`` and ``b`` were ever seen to move differently (any
+        evidence, weak or strong; an assumed "stayed" counts as "stayed")."""
+        key = (min(a, b), max(a, b))
+        if key in self.distinct or self.apart.get(key, 0.0) > 0.0:
             return True
         ha, hb = self.history.get(a), self.history.get(b)
         if ha is None or hb is None:
             return False
-        return any(x >= 0 and y >= 0 and x != y for x, y in zip(ha, hb, strict=True))
+        return any(
+            x >= 0 and y >= 0 and _observed(x) != _observed(y) for x, y in zip(ha, hb, strict=True)
+        )
+
+    def blocks_merge(self, a: int, b: int, *, assumed_weight: float = 0.5) -> bool:
+        """Weighed evidence: whether ``a`` and ``b`` must stay apart. Strong evidence
+        (``distinct``, or one observed to move while the other was observed to stay)
+        always does; weak evidence does unless one-body nudges outnumber it. Each "moved"
+        against an "assumed stayed" adds ``assumed_weight`` to the weak evidence."""
+        key = (min(a, b), max(a, b))
+        if key in self.distinct:
+            return True
+        weak = self.apart.get(key, 0.0)
+        ha, hb = self.history.get(a), self.history.get(b)
+        if ha is not None and hb is not None:
+            for x, y in zip(ha, hb, strict=True):
+                if {x, y} == {0, 1}:
+                    return True
+                if {x, y} == {1, ASSUMED_STAYED}:
+                    weak += assumed_weight
+        return weak > 0.0 and weak >= self.same.get(key, 0)
 
     def carried(self, events: Iterable[SegmentEvent]) -> MotionEvidence:
         """The evidence for a new hypothesis whose segments descend from ours by ``events``.
@@ -886,29 +933,46 @@ class MotionEvidence:
         """
         evs = list(events)
         out: set[tuple[int, int]] = set()
+        apart: dict[tuple[int, int], float] = {}
+        same: dict[tuple[int, int], int] = {}
         for i, ea in enumerate(evs):
             for eb in evs[i + 1 :]:
-                if any(
-                    (min(p, q), max(p, q)) in self.distinct
-                    for p in ea.parents
-                    for q in eb.parents
-                    if p != q
-                ):
-                    out.add((min(ea.label, eb.label), max(ea.label, eb.label)))
+                key = (min(ea.label, eb.label), max(ea.label, eb.label))
+                pairs = [(min(p, q), max(p, q)) for p in ea.parents for q in eb.parents if p != q]
+                if any(pq in self.distinct for pq in pairs):
+                    out.add(key)
+                w = sum(self.apart.get(pq, 0.0) for pq in pairs)
+                n = sum(self.same.get(pq, 0) for pq in pairs)
+                if w > 0.0:
+                    apart[key] = w
+                if n > 0:
+                    same[key] = n
         history = {
             e.label: _combine([self.history.get(p, (-1,) * self.n_nudges) for p in e.parents])
             if e.parents
-            else (0,) * self.n_nudges
+            else (ASSUMED_STAYED,) * self.n_nudges
             for e in evs
         }
-        return MotionEvidence(out, history, self.n_nudges)
+        return MotionEvidence(out, history, self.n_nudges, apart, same)
+
+
+#: The history state of a segment before its birth: assumed, not seen, to have stayed.
+ASSUMED_STAYED = 2
+
+
+def _observed(state: int) -> int:
+    """``state`` with an assumed "stayed" read as "stayed" (the unweighed evidence)."""
+    return 0 if state == ASSUMED_STAYED else state
 
 
 def _combine(histories: list[tuple[int, ...]]) -> tuple[int, ...]:
-    """Per nudge: the state all known entries agree on, else unknown (-1)."""
+    """Per nudge: the state all known entries agree on (an observed "stayed" over an
+    assumed one), else unknown (-1)."""
     out = []
     for states in zip(*histories, strict=True):
         known = {x for x in states if x >= 0}
+        if 0 in known:
+            known.discard(ASSUMED_STAYED)
         out.append(known.pop() if len(known) == 1 else -1)
     return tuple(out)
 
@@ -1013,11 +1077,24 @@ def merge_by_motion(
       fitted to both is no test: its linear part bridges two translations with a
       gradient and fits both to about a pixel.) Each model is extrapolated only from
       its interior to its own edge;
-    - a gap above ``distinct_gap_px + distinct_gap_rel * |motion|`` records the pair as
-      having moved apart (in ``evidence``, kept for good: a past difference in motion is
-      strong evidence of two objects);
+    - a gap above ``distinct_gap_px + distinct_gap_rel * |motion|`` (the tolerance)
+      records the pair as having moved apart (in ``evidence``, kept for good: a past
+      difference in motion is strong evidence of two objects);
     - a gap of at most ``same_gap_px`` with both segments moving (``moved_px``) is
       evidence of one body, and the pair is merged unless it was ever seen apart.
+
+    With ``weigh_evidence`` (the default; not in the paper) not every difference is
+    strong. On YCB tuning scenes 14 of the 43 objects that ended only partly segmented
+    were cut into two or more segments that never merged, mostly for one of two weak
+    reasons: a single nudge whose gap was a little above the tolerance (a rolling can, a
+    tilting box: image motion that is not quite affine), or a segment born later whose
+    "stayed" before its birth is an assumption (a weakly textured part of a pushed
+    object moves unseen). So only a gap above ``distinct_strong_factor`` times the
+    tolerance, and an observed "moved" against an observed "stayed", veto for good; a
+    gap between the tolerance and that bound adds its excess (0 to 1) to the pair's weak
+    evidence of two bodies, a "moved" against an "assumed stayed" adds
+    ``assumed_apart_weight``, and the pair merges once its nudges of one-body evidence
+    outnumber its weak evidence.
 
     Two objects pushed exactly together merge; the next nudge that moves them apart
     splits them again through Algorithm 1. Two segments that did not move give no
@@ -1049,7 +1126,13 @@ def merge_by_motion(
     motions = _segment_motions(labels, flow, flow_valid, config)
     _record_nudge(ev, refinement.events, motions, config)
     candidates = _merge_candidates(labels, motions, ev, refinement.events, config)
-    members = _merge_groups(refinement.events, candidates, ev)
+    w = config.assumed_apart_weight
+    blocks = (
+        (lambda a, b: ev.blocks_merge(a, b, assumed_weight=w))
+        if config.weigh_evidence
+        else ev.is_distinct
+    )
+    members = _merge_groups(refinement.events, candidates, blocks)
     if len(members) == len(refinement.events):
         return refinement, ev
     return _merged(refinement, labels, members, ev)
@@ -1099,22 +1182,27 @@ def _merge_candidates(
         # edge, so this is robust to the smeared flow at the edge itself.
         gap = float(np.median(ma.motion.gap_at(mb.motion, touch)))
         tol = cfg.distinct_gap_px + cfg.distinct_gap_rel * max(ma.speed, mb.speed)
-        if gap > tol:
+        strong = cfg.distinct_strong_factor * tol if cfg.weigh_evidence else tol
+        if gap > strong:
             ev.distinct.add((a, b))
-        elif (
-            gap <= cfg.same_gap_px
-            and min(ma.speed, mb.speed) >= cfg.moved_px
-            and (not cfg.merge_new_only or fresh(a) or fresh(b))
-        ):
-            candidates.append((gap, a, b))
+        elif gap > tol:
+            # Weak evidence of two bodies, 0 at the tolerance to 1 at the strong bound.
+            ev.apart[(a, b)] = ev.apart.get((a, b), 0.0) + (gap - tol) / (strong - tol)
+        elif gap <= cfg.same_gap_px and min(ma.speed, mb.speed) >= cfg.moved_px:
+            if cfg.weigh_evidence:
+                ev.same[(a, b)] = ev.same.get((a, b), 0) + 1
+            if not cfg.merge_new_only or fresh(a) or fresh(b):
+                candidates.append((gap, a, b))
     return candidates
 
 
 def _merge_groups(
-    events: tuple[SegmentEvent, ...], candidates: list[tuple[float, int, int]], ev: MotionEvidence
+    events: tuple[SegmentEvent, ...],
+    candidates: list[tuple[float, int, int]],
+    blocks: Callable[[int, int], bool],
 ) -> dict[int, set[int]]:
-    """Union-find over the candidates, best first, never joining groups seen apart;
-    returns the groups by their smallest label."""
+    """Union-find over the candidates, best first, never joining groups with a pair that
+    ``blocks`` keeps apart; returns the groups by their smallest label."""
     parent = {e.label: e.label for e in events}
 
     def root(x: int) -> int:
@@ -1126,9 +1214,9 @@ def _merge_groups(
     members: dict[int, set[int]] = {k: {k} for k in parent}
     for _, a, b in sorted(candidates):
         ra, rb = root(a), root(b)
-        if ra == rb or ev.is_distinct(a, b):
+        if ra == rb or blocks(a, b):
             continue
-        if any(ev.is_distinct(p, q) for p in members[ra] for q in members[rb]):
+        if any(blocks(p, q) for p in members[ra] for q in members[rb]):
             continue
         keep, gone = min(ra, rb), max(ra, rb)
         parent[gone] = keep
@@ -1163,6 +1251,19 @@ def _merged(
                 area=sum(by_label[k].area for k in group),
             )
         )
+
+    def renamed(key: tuple[int, int]) -> tuple[int, int] | None:
+        a, b = new_of[key[0]], new_of[key[1]]
+        return None if a == b else (min(a, b), max(a, b))
+
+    apart: dict[tuple[int, int], float] = {}
+    same: dict[tuple[int, int], int] = {}
+    for key, w in ev.apart.items():
+        if (nk := renamed(key)) is not None:
+            apart[nk] = apart.get(nk, 0.0) + w
+    for key, n in ev.same.items():
+        if (nk := renamed(key)) is not None:
+            same[nk] = same.get(nk, 0) + n
     merged = MotionEvidence(
         {(min(new_of[a], new_of[b]), max(new_of[a], new_of[b])) for a, b in ev.distinct},
         {
@@ -1170,6 +1271,8 @@ def _merged(
             for new, r in enumerate(sorted(members), start=1)
         },
         ev.n_nudges,
+        apart,
+        same,
     )
     return Refinement(labels=lut[labels], events=tuple(events)), merged
 
