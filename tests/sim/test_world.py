@@ -325,3 +325,54 @@ def test_the_probe_advances_until_it_touches_an_object_well_beyond_the_start() -
     assert push.contact
     assert push.end[0] - push.start[0] > 0.10  # it travelled the gap before the contact
     assert push.pushed_m == pytest.approx(0.005, abs=1e-3)
+
+
+class _ArrayServo:
+    """The PID law of :class:`nudgeseg.sim.tool.PIDServo` written on numpy 3-vectors, as
+    it was before the servo moved onto Python floats (the reference it must equal)."""
+
+    @staticmethod
+    def step_towards(servo, target) -> None:  # type: ignore[no-untyped-def]
+        w, cfg = servo.world, servo.config
+        dt = w.config.timestep_s
+        target = np.asarray(target, dtype=np.float64)
+        if cfg.hover_amplitude_m > 0:
+            target = target + servo._disturbance(w.time)
+        e = target - w.tool_tip()
+        integral = np.minimum(np.maximum(np.asarray(servo._integral) + e * dt, -0.01), 0.01)
+        servo._integral = integral.tolist()
+        f = cfg.kp * e + cfg.ki * integral - cfg.kd * w.tool_velocity()
+        limit = cfg.force_limit_n
+        w.set_tool_force(np.minimum(np.maximum(f, -limit), limit))
+        w.step()
+
+
+@pytest.mark.parametrize("body", ["arm", "quadrotor"])
+def test_the_servo_on_floats_moves_the_world_exactly_as_the_array_law(
+    body: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The servo's per-step law is written on Python floats for speed; the pile it pushes
+    must end where the numpy form of the same law leaves it, to the last bit."""
+    from nudgeseg.sim import tool
+
+    def pushed(reference: bool) -> np.ndarray:
+        world = _world("rocks", 5)
+        if reference:
+            monkeypatch.setattr(tool.PIDServo, "step_towards", _ArrayServo.step_towards)
+        else:
+            monkeypatch.undo()
+        centres = world.object_poses()[:, :3, 3]
+        start = centres.mean(axis=0)[:2] - np.array([0.08, 0.0])
+        push = tool.nudge(
+            world,
+            start,
+            np.array([1.0, 0.2]),
+            0.01,
+            config=tool.EMBODIMENTS[body],
+            rng=np.random.default_rng(0),
+        )
+        assert push.contact
+        return world.object_poses()
+
+    floats, array = pushed(False), pushed(True)
+    assert np.array_equal(floats, array)
