@@ -494,12 +494,12 @@ def test_weighed_evidence_a_marginal_gap_is_outvoted_a_large_one_is_not() -> Non
 
 def test_weak_evidence_outweighs_as_many_one_body_nudges() -> None:
     ev = MotionEvidence(apart={(1, 2): 1.0}, same={(1, 2): 1}, history={1: (1,), 2: (1,)})
-    assert ev.blocks_merge(1, 2)  # a tie keeps them apart
+    assert ev.blocks_merge(1, 2, assumed_weight=0.5)  # a tie keeps them apart
     ev.same[(1, 2)] = 2
-    assert not ev.blocks_merge(2, 1)
+    assert not ev.blocks_merge(2, 1, assumed_weight=0.5)
     # An observed "stayed" against "moved" is strong whatever the votes.
     ev.history[2] = (0,)
-    assert ev.blocks_merge(1, 2)
+    assert ev.blocks_merge(1, 2, assumed_weight=0.5)
 
 
 def test_motion_evidence_follows_the_parents() -> None:

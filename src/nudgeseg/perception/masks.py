@@ -906,7 +906,7 @@ class MotionEvidence:
             x >= 0 and y >= 0 and _observed(x) != _observed(y) for x, y in zip(ha, hb, strict=True)
         )
 
-    def blocks_merge(self, a: int, b: int, *, assumed_weight: float = 0.5) -> bool:
+    def blocks_merge(self, a: int, b: int, *, assumed_weight: float) -> bool:
         """Weighed evidence: whether ``a`` and ``b`` must stay apart. Strong evidence
         (``distinct``, or one observed to move while the other was observed to stay)
         always does; weak evidence does unless one-body nudges outnumber it. Each "moved"
