@@ -395,15 +395,13 @@ class TabletopWorld:
         self._body_ids = [m.body(n).id for n in self.object_names]
         self._free_qpos = [m.jnt_qposadr[m.joint(f"{n}_free").id] for n in self.object_names]
         self._free_dof = [m.jnt_dofadr[m.joint(f"{n}_free").id] for n in self.object_names]
-        self._tool_qpos = np.array([m.jnt_qposadr[m.joint(f"tool_{a}").id] for a in "xyz"])
-        self._tool_dof = np.array([m.jnt_dofadr[m.joint(f"tool_{a}").id] for a in "xyz"])
-        self._tool_act = np.array([m.actuator(f"tool_motor_{a}").id for a in "xyz"])
+        # The tool's three axes in qpos, qvel and ctrl. The servo reads and writes them
+        # every physics step: slices when the axes are contiguous (they are, as built
+        # here) are the cheapest to index.
+        self._tool_q = _as_slice(np.array([m.jnt_qposadr[m.joint(f"tool_{a}").id] for a in "xyz"]))
+        self._tool_v = _as_slice(np.array([m.jnt_dofadr[m.joint(f"tool_{a}").id] for a in "xyz"]))
+        self._tool_u = _as_slice(np.array([m.actuator(f"tool_motor_{a}").id for a in "xyz"]))
         self._tool_geom = m.geom("tool_probe").id
-        # The servo reads and writes the tool's three axes every physics step: slices when
-        # the axes are contiguous (they are, as built here) are the cheapest to index.
-        self._tool_q = _as_slice(self._tool_qpos)
-        self._tool_v = _as_slice(self._tool_dof)
-        self._tool_u = _as_slice(self._tool_act)
         self._cam_id = m.camera("view").id
         self._rig = int(m.body_mocapid[m.body("camera_rig").id])
         # geom id -> instance label (0 for table, tool, anything else)
@@ -464,11 +462,11 @@ class TabletopWorld:
 
     def tool_tip(self) -> NDArray[np.float64]:
         """World position of the tool tip ``(3,)``."""
-        return self.data.qpos[self._tool_qpos].copy()
+        return self.data.qpos[self._tool_q].copy()
 
     def tool_velocity(self) -> NDArray[np.float64]:
         """Tool tip velocity ``(3,)``, m/s."""
-        return self.data.qvel[self._tool_dof].copy()
+        return self.data.qvel[self._tool_v].copy()
 
     def tool_state(self) -> tuple[list[float], list[float]]:
         """Tool tip position (m) and velocity (m/s) as two lists of three floats: the
@@ -481,9 +479,9 @@ class TabletopWorld:
 
     def place_tool(self, position: NDArray[np.float64]) -> None:
         """Put the tool tip at ``position`` at rest (transit through free space)."""
-        self.data.qpos[self._tool_qpos] = position
-        self.data.qvel[self._tool_dof] = 0.0
-        self.data.ctrl[self._tool_act] = 0.0
+        self.data.qpos[self._tool_q] = position
+        self.data.qvel[self._tool_v] = 0.0
+        self.data.ctrl[self._tool_u] = 0.0
         mujoco.mj_forward(self.model, self.data)
 
     def park_tool(self) -> None:
