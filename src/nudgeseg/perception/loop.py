@@ -57,6 +57,7 @@ from nudgeseg.geometry import pixel_rays
 from nudgeseg.perception.belief import BeliefConfig, PileBelief
 from nudgeseg.perception.checks import MIN_OBJECT_AREA_PX
 from nudgeseg.perception.cluster import ClusterConfig, MotionSegmentation
+from nudgeseg.perception.complete import CompletionConfig, complete_untextured
 from nudgeseg.perception.flow import FlowEstimator, FlowResult, estimate_crop, rho_scale
 from nudgeseg.perception.masks import (
     ForwardMap,
@@ -122,6 +123,11 @@ class NudgeSegConfig:
     masks: MaskConfig = field(default_factory=MaskConfig)  # Algorithm 1
     termination: TerminationConfig = field(default_factory=TerminationConfig)  # Sec. II-C
     belief: BeliefConfig = field(default_factory=BeliefConfig)  # addition, see belief.py
+    # Addition, see complete.py: the final hypothesis grows over untextured object parts.
+    completion: CompletionConfig = field(default_factory=CompletionConfig)
+    # Pixels farther than this outside the pile are the table the completion's
+    # "untextured" level is measured on, pixels.
+    completion_table_margin_px: int = 20
     # The smallest object, pixels (see nudgeseg.perception.checks.MIN_OBJECT_AREA_PX):
     # smaller clusters, segments and split-off parts go, smaller segments are not nudged.
     min_object_area_px: int = MIN_OBJECT_AREA_PX
@@ -370,6 +376,13 @@ ADDITIONS: dict[str, Addition] = _additions(
         "only strong evidence of two bodies vetoes a merge; one-body nudges outvote weak",
     ),
     Addition(
+        "complete-untextured",
+        "Algorithm 1",
+        "completion.enabled",
+        False,
+        "the final segments take the untextured pixels next to them (not table, not seen)",
+    ),
+    Addition(
         "explore-policy",
         "II-B-1",
         "policy.kind",
@@ -457,7 +470,9 @@ class StepRecord:
 class NudgeSegResult:
     """Outcome of :func:`run_nudgeseg`."""
 
-    labels: NDArray[np.uint16]  # (H, W) final hypothesis in the frame of `frame`
+    # (H, W) final hypothesis in the frame of `frame`: the last of `hypotheses`, grown
+    # over the untextured pixels next to its segments (the complete-untextured addition)
+    labels: NDArray[np.uint16]
     frame: Frame  # the last observation
     pile: PileEstimate | None  # the active step's pile (None if none was found)
     steps: tuple[StepRecord, ...]  # one record per nudge
@@ -563,7 +578,7 @@ class _Run:
     def result(self, why: Termination) -> NudgeSegResult:
         assert self.before is not None
         return NudgeSegResult(
-            self.labels,
+            self._completed(),
             self.before,
             self.pile_estimate,
             tuple(self.steps),
@@ -572,6 +587,20 @@ class _Run:
             self.history,
             why,
         )
+
+    def _completed(self) -> NDArray[np.uint16]:
+        """The final hypothesis, grown over the untextured parts next to its segments
+        (complete.py); the loop's own without a pile (no table to measure texture on)."""
+        c = self.cfg.completion
+        if not c.enabled or self.pile.shape != self.labels.shape or not self.labels.any():
+            return self.labels
+        assert self.before is not None
+        near = near_segments(
+            self.pile.astype(np.uint16),
+            self.labels,
+            margin_px=self.cfg.completion_table_margin_px,
+        )
+        return complete_untextured(self.before.image, self.labels, ~near, config=c)
 
     # ------------------------------------------------------------------ the step
 
