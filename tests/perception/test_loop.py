@@ -13,7 +13,7 @@ from fake_robot import FakeRobot
 import nudgeseg.perception as perception
 from nudgeseg.perception.cluster import MotionSegmentation
 from nudgeseg.perception.flow import DISConfig, DISFlow, FlowResult
-from nudgeseg.perception.loop import LoopHooks, NudgeSegConfig, run_nudgeseg
+from nudgeseg.perception.loop import LoopHooks, NudgeSegConfig, NudgeSegResult, run_nudgeseg
 from nudgeseg.perception.masks import iou_matrix, mean_iou
 from nudgeseg.perception.pile import PileConfig
 from nudgeseg.perception.policy import PolicyConfig
@@ -89,6 +89,34 @@ def test_fake_robot_passes_motion_on_to_touching_blobs() -> None:
 
 
 # ---------------------------------------------------------------------- the loop
+
+
+def test_the_final_labels_take_the_untextured_half_of_a_blob() -> None:
+    """complete-untextured: a blob whose right half is uniform moves, but only its
+    textured half shows it; the final labels (not the steps' hypotheses) take the rest."""
+
+    def run(config: NudgeSegConfig) -> tuple[FakeRobot, NudgeSegResult]:
+        robot = FakeRobot(n_blobs=3, seed=0)
+        tex = robot.blobs[0].texture
+        tex[:, tex.shape[1] // 2 :] = float(tex.mean())
+        return robot, run_nudgeseg(robot, _flow(), config=config, seed=0)
+
+    robot, res = run(FAKE_CONFIG)
+    blob = robot.labels() == 1
+    hyp, lab = res.hypotheses[-1], res.labels
+    assert np.all(lab[hyp > 0] == hyp[hyp > 0])  # it only adds
+    grown = lab != hyp
+    assert np.count_nonzero(grown) >= 100
+    assert np.count_nonzero(grown & blob) >= 0.95 * np.count_nonzero(grown)
+
+    def blob_iou(labels: np.ndarray) -> float:
+        seg = labels == np.bincount(labels[blob], minlength=2)[1:].argmax() + 1
+        return float(np.count_nonzero(seg & blob) / np.count_nonzero(seg | blob))
+
+    assert blob_iou(lab) >= blob_iou(hyp) + 0.05
+    _, off = run(FAKE_CONFIG.without("complete-untextured"))
+    np.testing.assert_array_equal(off.labels, off.hypotheses[-1])
+    np.testing.assert_array_equal(off.labels, hyp)
 
 
 @pytest.mark.parametrize(("n_blobs", "seed"), [(3, 0), (4, 1)])
