@@ -1,13 +1,17 @@
-"""Picture and count what the complete-untextured addition changes, on tuning seeds.
+"""Picture and count what the final-label additions change, on tuning seeds.
 
-Runs NudgeSeg trials with the default settings and compares, for every ground-truth
-object, the IoU of its best segment in the loop's last hypothesis (``hypotheses[-1]``)
-with that in the completed final labels (``labels``). Prints how many objects gained or
-lost more than 0.05 and the mean IoU / DR_75 of both, and writes the crops of the
-objects that gained most (segment red, the object's true outline green) to ``--out``.
+The final labels are the loop's last hypothesis completed over its untextured parts
+(complete-untextured) and snapped to the image's edges (snap-edges). Runs NudgeSeg
+trials with the default settings (``--without`` switches additions off) and compares,
+for every ground-truth object, the IoU of its best segment in the loop's last
+hypothesis (``hypotheses[-1]``) with that in the final labels (``labels``). Prints how
+many objects gained or lost more than 0.05 and the mean IoU / DR_75 of both, and writes
+the crops of the objects that gained most (segment red, the true outline green) to
+``--out``.
 
     python benchmarks/picture_completion.py --objects ycb --seeds 0-29 \
-        --ycb-dir ../shared/data/ycb --out docs/completion.png [--workers 2] [--show 6]
+        --ycb-dir ../shared/data/ycb --out docs/completion.png [--workers 2] [--show 6] \
+        [--without snap-edges]
 """
 
 from __future__ import annotations
@@ -27,13 +31,15 @@ def _seeds(text: str) -> list[int]:
     return list(range(int(a), int(b or a) + 1))
 
 
-def _one(job: tuple[str, int, str | None]) -> dict[str, Any]:
-    objects, seed, ycb_dir = job
+def _one(job: tuple[str, int, str | None, tuple[str, ...]]) -> dict[str, Any]:
+    objects, seed, ycb_dir, without = job
     os.environ.setdefault("MUJOCO_GL", "egl")
     from nudgeseg.eval.metrics import score_segmentation
     from nudgeseg.eval.trial import TrialSpec, run_trial
+    from nudgeseg.perception.loop import NudgeSegConfig
 
-    o = run_trial(TrialSpec(objects=objects, seed=seed, ycb_dir=ycb_dir))
+    config = NudgeSegConfig().without(*without)
+    o = run_trial(TrialSpec(objects=objects, seed=seed, ycb_dir=ycb_dir, method=config))
     before, after = o.result.hypotheses[-1], o.result.labels
     return {
         "seed": seed,
@@ -90,8 +96,10 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", default="completion.png", help="PNG of the largest gains")
     ap.add_argument("--show", type=int, default=6, help="objects in the picture")
+    ap.add_argument("--without", default="", help="additions to switch off, comma-separated")
     args = ap.parse_args()
-    jobs = [(args.objects, s, args.ycb_dir) for s in _seeds(args.seeds)]
+    without = tuple(w for w in args.without.split(",") if w)
+    jobs = [(args.objects, s, args.ycb_dir, without) for s in _seeds(args.seeds)]
     with ProcessPoolExecutor(args.workers, mp_context=mp.get_context("spawn")) as ex:
         trials = list(ex.map(_one, jobs))
     gains = []
@@ -101,7 +109,7 @@ def main() -> None:
     d = np.array([g[0] for g in gains])
     gained, lost = int((d > 0.05).sum()), int((d < -0.05).sum())
     print(f"{len(d)} objects: {gained} gained > 0.05 IoU, {lost} lost > 0.05")
-    for name, i in (("loop's last hypothesis", 0), ("completed labels", 1)):
+    for name, i in (("loop's last hypothesis", 0), ("final labels", 1)):
         iou = np.mean([t["scores"][i].iou for t in trials])
         dr75 = np.mean([t["scores"][i].dr75 for t in trials])
         print(f"{name:24s} IoU {iou:.3f}  DR75 {100 * dr75:.1f} %")
@@ -114,7 +122,7 @@ def main() -> None:
         box = (max(ys.min() - 15, 0), ys.max() + 15, max(xs.min() - 15, 0), xs.max() + 15)
         title = f"seed {seed}: loop IoU {i0:.2f}"
         left = _tile(t["image"], t["before"] == s, obj, box, title)
-        right = _tile(t["image"], t["after"] == s, obj, box, f"completed IoU {i1:.2f}")
+        right = _tile(t["image"], t["after"] == s, obj, box, f"final IoU {i1:.2f}")
         rows.append(np.hstack([left, right]))
     if rows:
         if len(rows) % 2:

@@ -18,6 +18,7 @@ from nudgeseg.perception.masks import iou_matrix, mean_iou
 from nudgeseg.perception.pile import PileConfig
 from nudgeseg.perception.policy import PolicyConfig
 from nudgeseg.perception.segmenter import DBSCANSegmenter, MotionSegmenter
+from nudgeseg.perception.snap import segment_cores
 from nudgeseg.perception.termination import TerminationConfig
 from nudgeseg.robot.interface import Frame, Robot
 
@@ -101,7 +102,7 @@ def test_the_final_labels_take_the_untextured_half_of_a_blob() -> None:
         tex[:, tex.shape[1] // 2 :] = float(tex.mean())
         return robot, run_nudgeseg(robot, _flow(), config=config, seed=0)
 
-    robot, res = run(FAKE_CONFIG)
+    robot, res = run(FAKE_CONFIG.without("snap-edges"))
     blob = robot.labels() == 1
     hyp, lab = res.hypotheses[-1], res.labels
     assert np.all(lab[hyp > 0] == hyp[hyp > 0])  # it only adds
@@ -114,9 +115,29 @@ def test_the_final_labels_take_the_untextured_half_of_a_blob() -> None:
         return float(np.count_nonzero(seg & blob) / np.count_nonzero(seg | blob))
 
     assert blob_iou(lab) >= blob_iou(hyp) + 0.05
-    _, off = run(FAKE_CONFIG.without("complete-untextured"))
+    _, off = run(FAKE_CONFIG.without("complete-untextured", "snap-edges"))
     np.testing.assert_array_equal(off.labels, off.hypotheses[-1])
     np.testing.assert_array_equal(off.labels, hyp)
+
+
+@pytest.mark.parametrize(("n_blobs", "seed"), [(3, 0), (4, 1)])
+def test_the_final_labels_snap_onto_the_blobs_edges(n_blobs: int, seed: int) -> None:
+    """snap-edges: the final labels' rims move onto the blobs' outlines (IoU with the
+    truth up by 0.02 or more; measured +0.04), and the steps are those of the loop
+    without it (it runs on the final hypothesis only)."""
+
+    def run(config: NudgeSegConfig) -> tuple[FakeRobot, NudgeSegResult]:
+        robot = FakeRobot(n_blobs=n_blobs, seed=seed)
+        return robot, run_nudgeseg(robot, _flow(), config=config, seed=seed)
+
+    robot, res = run(FAKE_CONFIG)
+    _, off = run(FAKE_CONFIG.without("snap-edges"))
+    gt = robot.labels()
+    assert len(res.hypotheses) == len(off.hypotheses)
+    for a, b in zip(res.hypotheses, off.hypotheses, strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert np.count_nonzero(res.labels != off.labels) >= 100
+    assert mean_iou(res.labels, gt) >= mean_iou(off.labels, gt) + 0.02
 
 
 @pytest.mark.parametrize(("n_blobs", "seed"), [(3, 0), (4, 1)])
@@ -154,7 +175,12 @@ def test_loop_segments_the_fake_pile(n_blobs: int, seed: int) -> None:
         "verification" in kinds
     )
     assert len(res.hypotheses) == len(res.frames) == res.n_nudges
-    np.testing.assert_array_equal(res.hypotheses[-1], res.labels)
+    # The final labels are the last hypothesis, completed and snapped to the image's
+    # edges: every segment keeps its core and its label.
+    hyp = res.hypotheses[-1]
+    core = segment_cores(hyp, FAKE_CONFIG.edge_snap.core_px)
+    np.testing.assert_array_equal(res.labels[core], hyp[core])
+    assert set(np.unique(res.labels)) == set(np.unique(hyp))
     for s in res.steps:
         t = s.timings
         assert min(t.flow_s, t.segmentation_s, t.policy_s, t.propagation_s, t.robot_s) >= 0
@@ -223,7 +249,7 @@ def test_a_split_on_verification_sends_the_loop_back_to_nudging() -> None:
         termination=TerminationConfig(n_compare=1, explore_unexplained=False),
         masks=dataclasses.replace(FAKE_CONFIG.masks, smooth_radius_px=0),
         roi_margin_px=None,
-    ).without(*WITHOUT_BELIEF)
+    ).without(*WITHOUT_BELIEF, "snap-edges")  # scripted masks, not the frames' objects
     res = run_nudgeseg(
         FakeRobot(n_blobs=2, seed=0), _ZeroFlow(), config=config, segmenter=segmenter
     )
@@ -314,7 +340,7 @@ def test_verification_nudges_the_unexplained_pile_and_resumes_on_a_new_object() 
         termination=TerminationConfig(n_compare=1, unexplained_attempts=1),
         masks=dataclasses.replace(FAKE_CONFIG.masks, smooth_radius_px=0),
         roi_margin_px=None,
-    ).without(*WITHOUT_BELIEF)
+    ).without(*WITHOUT_BELIEF, "snap-edges")  # scripted masks, not the frames' objects
     res = run_nudgeseg(
         FakeRobot(n_blobs=2, seed=0), _ZeroFlow(), config=config, segmenter=segmenter
     )
@@ -377,6 +403,8 @@ SCRIPTED = dataclasses.replace(
     termination=TerminationConfig(n_compare=1, explore_unexplained=False),
     masks=dataclasses.replace(FAKE_CONFIG.masks, smooth_radius_px=0),
     roi_margin_px=None,  # the scripts are whole frames
+    # The scripted masks are not the frames' objects: no snapping to the frames' edges.
+    edge_snap=dataclasses.replace(FAKE_CONFIG.edge_snap, enabled=False),
 )
 
 

@@ -85,6 +85,7 @@ from nudgeseg.perception.pile import (
 )
 from nudgeseg.perception.policy import Policy, PolicyConfig, PolicyView, make_policy
 from nudgeseg.perception.segmenter import DBSCANSegmenter, MotionSegmenter
+from nudgeseg.perception.snap import EdgeSnapConfig, snap_to_edges
 from nudgeseg.perception.termination import (
     ConvergenceWindow,
     TerminationConfig,
@@ -128,6 +129,8 @@ class NudgeSegConfig:
     # Pixels farther than this outside the pile are the table the completion's
     # "untextured" level is measured on, pixels.
     completion_table_margin_px: int = 20
+    # Addition, see snap.py: the final hypothesis's rims move onto the image's edges.
+    edge_snap: EdgeSnapConfig = field(default_factory=EdgeSnapConfig)
     # The smallest object, pixels (see nudgeseg.perception.checks.MIN_OBJECT_AREA_PX):
     # smaller clusters, segments and split-off parts go, smaller segments are not nudged.
     min_object_area_px: int = MIN_OBJECT_AREA_PX
@@ -383,6 +386,13 @@ ADDITIONS: dict[str, Addition] = _additions(
         "the final segments take the untextured pixels next to them (not table, not seen)",
     ),
     Addition(
+        "snap-edges",
+        "Algorithm 1",
+        "edge_snap.enabled",
+        False,
+        "the final segments' rims move onto the nearest intensity edge (random walker)",
+    ),
+    Addition(
         "explore-policy",
         "II-B-1",
         "policy.kind",
@@ -472,6 +482,7 @@ class NudgeSegResult:
 
     # (H, W) final hypothesis in the frame of `frame`: the last of `hypotheses`, grown
     # over the untextured pixels next to its segments (the complete-untextured addition)
+    # and its rims snapped to the image's edges (the snap-edges addition)
     labels: NDArray[np.uint16]
     frame: Frame  # the last observation
     pile: PileEstimate | None  # the active step's pile (None if none was found)
@@ -578,7 +589,7 @@ class _Run:
     def result(self, why: Termination) -> NudgeSegResult:
         assert self.before is not None
         return NudgeSegResult(
-            self._completed(),
+            self._final_labels(),
             self.before,
             self.pile_estimate,
             tuple(self.steps),
@@ -587,6 +598,12 @@ class _Run:
             self.history,
             why,
         )
+
+    def _final_labels(self) -> NDArray[np.uint16]:
+        """The final hypothesis: completed over its untextured parts (complete.py), then
+        its rims snapped to the image's edges (snap.py)."""
+        assert self.before is not None
+        return snap_to_edges(self.before.image, self._completed(), config=self.cfg.edge_snap)
 
     def _completed(self) -> NDArray[np.uint16]:
         """The final hypothesis, grown over the untextured parts next to its segments
