@@ -53,7 +53,10 @@ class BeliefConfig:
     # over by the nudge's flow and its refined mask (the paper's convergence test, per
     # segment). On tuning seeds 0-11 "moved once" ended GrassMoss runs after 5.3 nudges
     # with a quarter of the rocks half segmented; "moved twice" lifted its IoU 0.65 ->
-    # 0.71 but spent the whole budget on YCB.
+    # 0.71 but spent the whole budget on YCB. With snap-edges, tuning seeds 0-29:
+    # confirmed at once (confirm_moves 0) gave YCB IoU 0.584 in 5.4 nudges against 0.671
+    # in 12.8; stable_iou 0.7 gave YCB 0.680 (12.4 nudges) and Rocks 0.776 (9.4 against
+    # 10.5) but GrassMoss 0.723 against 0.740 and ycb-more 0.370 against 0.403, so 0.8.
     confirm_moves: int = 1
     stable_iou: float | None = 0.8
     # Push length factor after each push that touched something and showed no motion,
