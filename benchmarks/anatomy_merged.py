@@ -1,0 +1,110 @@
+"""Why objects end merged: did the two objects of a merged segment ever move apart?
+
+Runs NudgeSeg trials (default settings, tuning seeds) and, for every final segment that
+covers at least 30 % of two or more ground-truth objects (the anatomy's "merged"
+rule), looks up in the simulator's ground truth of every nudge which of the pair moved:
+
+- ``both``: nudges that moved the two together;
+- ``only_a`` / ``only_b``: nudges that moved one of them alone;
+- ``stacked``: their centres lie less than ``--stack-xy-m`` apart horizontally and more
+  than ``--stack-dz-m`` apart in height at the start (one rests on the other).
+
+A pair of which one object never moved alone can only be told apart by a difference in
+their common motion; a pair never moved apart at all cannot be told apart by motion.
+Ground truth is read here, in the evaluation layer, only to explain the failures.
+
+    python benchmarks/anatomy_merged.py --objects ycb --seeds 0-29 \
+        --ycb-dir ../shared/data/ycb [--workers 2] [--without snap-edges]
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing as mp
+import os
+from concurrent.futures import ProcessPoolExecutor
+from typing import Any
+
+import numpy as np
+
+
+def _seeds(text: str) -> list[int]:
+    a, _, b = text.partition("-")
+    return list(range(int(a), int(b or a) + 1))
+
+
+def _one(job: tuple[str, int, str | None, tuple[str, ...], float, float]) -> list[dict[str, Any]]:
+    objects, seed, ycb_dir, without, stack_xy, stack_dz = job
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from nudgeseg.eval.trial import TrialSpec, run_trial
+    from nudgeseg.perception.loop import NudgeSegConfig
+
+    config = NudgeSegConfig().without(*without)
+    o = run_trial(TrialSpec(objects=objects, seed=seed, ycb_dir=ycb_dir, method=config))
+    assert o.anatomy is not None and o.initial_frame is not None
+    anatomy = o.anatomy.to_dict()
+    moved = [set(n["moved"]) for n in anatomy["per_nudge"]]
+    poses = o.oracle.object_poses(o.initial_frame.index)
+    centre = {i + 1: poses[i][:3, 3] for i in range(len(poses))}
+    lab, gt = o.result.labels, o.gt_labels
+    rows = []
+    for s in np.unique(lab[lab > 0]):
+        seg = lab == s
+        inside = [
+            int(k)
+            for k in np.unique(gt[seg & (gt > 0)])
+            if (seg & (gt == k)).sum() >= 0.3 * (gt == k).sum()
+        ]
+        for i, a in enumerate(inside):
+            for b in inside[i + 1 :]:
+                d = centre[a] - centre[b]
+                rows.append(
+                    {
+                        "seed": seed,
+                        "a": a,
+                        "b": b,
+                        "both": sum(a in m and b in m for m in moved),
+                        "only_a": sum(a in m and b not in m for m in moved),
+                        "only_b": sum(b in m and a not in m for m in moved),
+                        "stacked": bool(np.hypot(d[0], d[1]) < stack_xy and abs(d[2]) > stack_dz),
+                    }
+                )
+    return rows
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--objects", default="ycb")
+    ap.add_argument("--seeds", default="0-29", help="tuning seeds, e.g. 0-29")
+    ap.add_argument("--ycb-dir", default=os.environ.get("NUDGESEG_YCB_DIR"))
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--without", default="", help="additions to switch off, comma-separated")
+    ap.add_argument("--stack-xy-m", type=float, default=0.045, help="stacked: centres closer")
+    ap.add_argument("--stack-dz-m", type=float, default=0.03, help="stacked: heights apart")
+    args = ap.parse_args()
+    without = tuple(w for w in args.without.split(",") if w)
+    jobs = [
+        (args.objects, s, args.ycb_dir, without, args.stack_xy_m, args.stack_dz_m)
+        for s in _seeds(args.seeds)
+    ]
+    with ProcessPoolExecutor(args.workers, mp_context=mp.get_context("spawn")) as ex:
+        rows = [r for trial in ex.map(_one, jobs) for r in trial]
+    print("seed  a  b  both only_a only_b stacked")
+    for r in rows:
+        print(
+            f"{r['seed']:4d} {r['a']:2d} {r['b']:2d} {r['both']:5d} {r['only_a']:6d} "
+            f"{r['only_b']:6d} {'yes' if r['stacked'] else 'no'}"
+        )
+    n = len(rows)
+    never = sum(r["only_a"] == 0 and r["only_b"] == 0 for r in rows)
+    one_never = sum((r["only_a"] == 0) != (r["only_b"] == 0) for r in rows)
+    stacked = sum(r["stacked"] for r in rows)
+    print(
+        f"{n} merged pairs: {never} never moved apart, {one_never} with one object never "
+        f"moved without the other, {n - never - one_never} moved apart both ways; "
+        f"{stacked} stacked"
+    )
+
+
+if __name__ == "__main__":
+    main()
