@@ -20,17 +20,11 @@ Ground truth is read here, in the evaluation layer, only to explain the failures
 from __future__ import annotations
 
 import argparse
-import multiprocessing as mp
 import os
-from concurrent.futures import ProcessPoolExecutor
 from typing import Any
 
 import numpy as np
-
-
-def _seeds(text: str) -> list[int]:
-    a, _, b = text.partition("-")
-    return list(range(int(a), int(b or a) + 1))
+from _tuning import map_trials, parse_seeds
 
 
 def _one(job: tuple[str, int, str | None, tuple[str, ...], float, float]) -> list[dict[str, Any]]:
@@ -85,10 +79,9 @@ def main() -> None:
     without = tuple(w for w in args.without.split(",") if w)
     jobs = [
         (args.objects, s, args.ycb_dir, without, args.stack_xy_m, args.stack_dz_m)
-        for s in _seeds(args.seeds)
+        for s in parse_seeds(args.seeds)
     ]
-    with ProcessPoolExecutor(args.workers, mp_context=mp.get_context("spawn")) as ex:
-        rows = [r for trial in ex.map(_one, jobs) for r in trial]
+    rows = [r for trial in map_trials(_one, jobs, args.workers) for r in trial]
     print("seed  a  b  both only_a only_b stacked")
     for r in rows:
         print(

@@ -17,18 +17,12 @@ the crops of the objects that gained most (segment red, the true outline green) 
 from __future__ import annotations
 
 import argparse
-import multiprocessing as mp
 import os
-from concurrent.futures import ProcessPoolExecutor
 from typing import Any
 
 import cv2
 import numpy as np
-
-
-def _seeds(text: str) -> list[int]:
-    a, _, b = text.partition("-")
-    return list(range(int(a), int(b or a) + 1))
+from _tuning import map_trials, parse_seeds
 
 
 def _one(job: tuple[str, int, str | None, tuple[str, ...]]) -> dict[str, Any]:
@@ -99,9 +93,8 @@ def main() -> None:
     ap.add_argument("--without", default="", help="additions to switch off, comma-separated")
     args = ap.parse_args()
     without = tuple(w for w in args.without.split(",") if w)
-    jobs = [(args.objects, s, args.ycb_dir, without) for s in _seeds(args.seeds)]
-    with ProcessPoolExecutor(args.workers, mp_context=mp.get_context("spawn")) as ex:
-        trials = list(ex.map(_one, jobs))
+    jobs = [(args.objects, s, args.ycb_dir, without) for s in parse_seeds(args.seeds)]
+    trials = map_trials(_one, jobs, args.workers)
     gains = []
     for t in trials:
         for k, s, i0, i1 in _best_ious(t["before"], t["after"], t["gt"]):

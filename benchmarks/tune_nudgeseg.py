@@ -14,14 +14,13 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import multiprocessing as mp
 import os
 import time
 from collections import Counter
-from concurrent.futures import ProcessPoolExecutor
 from typing import Any
 
 import numpy as np
+from _tuning import map_trials, parse_seeds
 
 
 def _config(overrides: dict[str, Any]):  # noqa: ANN202
@@ -93,16 +92,8 @@ def main() -> None:
         "--ycb-dir", default=os.path.join(os.path.dirname(__file__), "../../shared/data/ycb")
     )
     args = ap.parse_args()
-    if "-" in args.seeds:
-        a, b = (int(x) for x in args.seeds.split("-"))
-        seeds = list(range(a, b + 1))
-    else:
-        seeds = [int(x) for x in args.seeds.split(",")]
-    if max(seeds) >= 1000:
-        raise SystemExit("seeds >= 1000 are evaluation seeds; tune on seeds < 100")
-    ctx = mp.get_context("spawn")
-    with ProcessPoolExecutor(args.workers, mp_context=ctx) as ex:
-        rows = list(ex.map(_one, [(s, args) for s in seeds]))
+    seeds = parse_seeds(args.seeds)
+    rows = map_trials(_one, [(s, args) for s in seeds], args.workers)
     print("seed   iou  dr50  dr75 iou_s segs objs nudges termination seconds")
     for r in rows:
         print(
