@@ -6,7 +6,9 @@ path); not part of the package.
 
 from __future__ import annotations
 
+import argparse
 import multiprocessing as mp
+import os
 from collections.abc import Callable, Iterable
 from concurrent.futures import ProcessPoolExecutor
 from typing import TypeVar
@@ -37,3 +39,20 @@ def map_trials(fn: Callable[[_J], _R], jobs: Iterable[_J], workers: int) -> list
     """``fn`` over ``jobs`` in ``workers`` spawned processes, results in job order."""
     with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as ex:
         return list(ex.map(fn, jobs))
+
+
+def trial_arguments(description: str) -> argparse.ArgumentParser:
+    """A parser with the options every tuning-trial script takes: ``--objects``,
+    ``--seeds``, ``--ycb-dir``, ``--workers`` and ``--without`` (see :func:`without`)."""
+    ap = argparse.ArgumentParser(description=description)
+    ap.add_argument("--objects", default="ycb")
+    ap.add_argument("--seeds", default="0-29", help="tuning seeds, e.g. 0-29")
+    ap.add_argument("--ycb-dir", default=os.environ.get("NUDGESEG_YCB_DIR"))
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--without", default="", help="additions to switch off, comma-separated")
+    return ap
+
+
+def without(args: argparse.Namespace) -> tuple[str, ...]:
+    """The additions named by ``--without``."""
+    return tuple(w for w in args.without.split(",") if w)

@@ -19,21 +19,20 @@ Ground truth is read here, in the evaluation layer, only to explain the failures
 
 from __future__ import annotations
 
-import argparse
 import os
 from typing import Any
 
 import numpy as np
-from _tuning import map_trials, parse_seeds
+from _tuning import map_trials, parse_seeds, trial_arguments, without
 
 
 def _one(job: tuple[str, int, str | None, tuple[str, ...], float, float]) -> list[dict[str, Any]]:
-    objects, seed, ycb_dir, without, stack_xy, stack_dz = job
+    objects, seed, ycb_dir, off, stack_xy, stack_dz = job
     os.environ.setdefault("MUJOCO_GL", "egl")
     from nudgeseg.eval.trial import TrialSpec, run_trial
     from nudgeseg.perception.loop import NudgeSegConfig
 
-    config = NudgeSegConfig().without(*without)
+    config = NudgeSegConfig().without(*off)
     o = run_trial(TrialSpec(objects=objects, seed=seed, ycb_dir=ycb_dir, method=config))
     assert o.anatomy is not None and o.initial_frame is not None
     anatomy = o.anatomy.to_dict()
@@ -67,18 +66,13 @@ def _one(job: tuple[str, int, str | None, tuple[str, ...], float, float]) -> lis
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--objects", default="ycb")
-    ap.add_argument("--seeds", default="0-29", help="tuning seeds, e.g. 0-29")
-    ap.add_argument("--ycb-dir", default=os.environ.get("NUDGESEG_YCB_DIR"))
-    ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--without", default="", help="additions to switch off, comma-separated")
+    ap = trial_arguments(__doc__.splitlines()[0])
     ap.add_argument("--stack-xy-m", type=float, default=0.045, help="stacked: centres closer")
     ap.add_argument("--stack-dz-m", type=float, default=0.03, help="stacked: heights apart")
     args = ap.parse_args()
-    without = tuple(w for w in args.without.split(",") if w)
+    off = without(args)
     jobs = [
-        (args.objects, s, args.ycb_dir, without, args.stack_xy_m, args.stack_dz_m)
+        (args.objects, s, args.ycb_dir, off, args.stack_xy_m, args.stack_dz_m)
         for s in parse_seeds(args.seeds)
     ]
     rows = [r for trial in map_trials(_one, jobs, args.workers) for r in trial]

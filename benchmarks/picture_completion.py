@@ -16,23 +16,22 @@ the crops of the objects that gained most (segment red, the true outline green) 
 
 from __future__ import annotations
 
-import argparse
 import os
 from typing import Any
 
 import cv2
 import numpy as np
-from _tuning import map_trials, parse_seeds
+from _tuning import map_trials, parse_seeds, trial_arguments, without
 
 
 def _one(job: tuple[str, int, str | None, tuple[str, ...]]) -> dict[str, Any]:
-    objects, seed, ycb_dir, without = job
+    objects, seed, ycb_dir, off = job
     os.environ.setdefault("MUJOCO_GL", "egl")
     from nudgeseg.eval.metrics import score_segmentation
     from nudgeseg.eval.trial import TrialSpec, run_trial
     from nudgeseg.perception.loop import NudgeSegConfig
 
-    config = NudgeSegConfig().without(*without)
+    config = NudgeSegConfig().without(*off)
     o = run_trial(TrialSpec(objects=objects, seed=seed, ycb_dir=ycb_dir, method=config))
     before, after = o.result.hypotheses[-1], o.result.labels
     return {
@@ -83,17 +82,12 @@ def _tile(
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--objects", default="ycb")
-    ap.add_argument("--seeds", default="0-29", help="tuning seeds, e.g. 0-29")
-    ap.add_argument("--ycb-dir", default=os.environ.get("NUDGESEG_YCB_DIR"))
-    ap.add_argument("--workers", type=int, default=2)
+    ap = trial_arguments(__doc__.splitlines()[0])
     ap.add_argument("--out", default="completion.png", help="PNG of the largest gains")
     ap.add_argument("--show", type=int, default=6, help="objects in the picture")
-    ap.add_argument("--without", default="", help="additions to switch off, comma-separated")
     args = ap.parse_args()
-    without = tuple(w for w in args.without.split(",") if w)
-    jobs = [(args.objects, s, args.ycb_dir, without) for s in parse_seeds(args.seeds)]
+    off = without(args)
+    jobs = [(args.objects, s, args.ycb_dir, off) for s in parse_seeds(args.seeds)]
     trials = map_trials(_one, jobs, args.workers)
     gains = []
     for t in trials:
