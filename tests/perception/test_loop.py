@@ -654,6 +654,35 @@ def test_with_the_belief_confirmed_segments_get_no_verification_push() -> None:
         assert mean_iou(res.labels, lab(a, b)) == 1.0
 
 
+def test_a_verification_push_that_moved_nothing_is_made_again() -> None:
+    """Two squares revealed by the first nudge; no later push shows any motion, so no
+    verification push confirms its segment. With verify_attempts=2 each segment gets a
+    second push: longer after contact without motion, from the other side after a push
+    that touched nothing. As printed (1), one push each."""
+    a, b = _square(80, 110), _square(80, 190)
+
+    def run(attempts: int) -> NudgeSegResult:
+        termination = dataclasses.replace(SCRIPTED.termination, verify_attempts=attempts)
+        return run_nudgeseg(
+            FakeRobot(n_blobs=2, seed=0),
+            _ZeroFlow(),
+            config=dataclasses.replace(SCRIPTED, termination=termination),
+            segmenter=_Scripted(lambda n: lab(a, b) if n == 1 else np.zeros((240, 320), np.uint16)),
+        )
+
+    once = [s for s in run(1).steps if s.kind == "verification"]
+    assert [s.label for s in once] == [1, 2]
+    twice = [s for s in run(2).steps if s.kind == "verification"]
+    assert [s.label for s in twice] == [1, 1, 2, 2]
+    first, again = twice[0], twice[1]
+    assert first.contact and again.distance_m > first.distance_m  # touched, nothing seen
+    missed, other_side = twice[2], twice[3]
+    assert not missed.contact and other_side.distance_m == missed.distance_m
+    assert missed.direction_px @ other_side.direction_px < -0.9
+    with pytest.raises(ValueError, match="verify_attempts"):
+        TerminationConfig(verify_attempts=0)
+
+
 def test_a_raised_part_of_the_pile_that_never_moves_is_pushed_from_three_sides() -> None:
     """The camera move shows something raised inside the pile (parallax); no push makes
     it move (the segmenter sees nothing). The exploring policy pushes it three times,

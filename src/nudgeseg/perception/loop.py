@@ -1042,28 +1042,41 @@ class _Run:
 
     def verify_segments(self) -> Verdict:
         """Sec. II-C: each segment once, towards its geometric centre; a split (the
-        segment gets more than one descendant) means the hypothesis was incomplete."""
+        segment gets more than one descendant) means the hypothesis was incomplete.
+        With ``termination.verify_attempts`` > 1 (and the belief), a segment the push
+        left unconfirmed is pushed again."""
         offset = self.cfg.policy.boundary_offset_px
         pending = [e.label for e in self.history.at(self.steps[-1].index)]
         tc = self.cfg.termination
-        if tc.use_belief and tc.skip_confirmed and self.belief is not None:
+        belief = self.belief if tc.use_belief else None
+        if belief is not None and tc.skip_confirmed:
             # A segment a nudge moved as one body since it was revealed passed the test.
-            confirmed = self.belief.confirmed()
+            confirmed = belief.confirmed()
             pending = [q for q in pending if q not in confirmed]
+        # Per pending segment, the directions of its pushes that touched nothing, and
+        # how many pushes it has had.
+        missed: dict[int, list[NDArray[np.float64]]] = {}
+        pushes: dict[int, int] = {}
         while pending:
             if self.budget_left <= 0:
                 return "budget"
             target = pending.pop(0)
             mask = self.labels == target
+            # A repeated push is longer after contact without motion (the belief's factor).
+            again = belief is not None and pushes.get(target, 0) > 0
+            factor = belief.retry_factor if belief is not None and again else 1.0
             t0 = time.perf_counter()
             point, direction = verification_nudge(
-                mask, offset_px=offset, avoid=(self.labels > 0) & ~mask
+                mask,
+                offset_px=offset,
+                avoid=(self.labels > 0) & ~mask,
+                not_from=np.array(missed[target]) if missed.get(target) else None,
             )
             nudge = _Nudge(
                 "verification",
                 point,
                 direction,
-                self.cfg.policy.distance_m,
+                self.cfg.policy.distance_m * factor,
                 label=target,
                 reason="verification",
                 timings=StepTimings(policy_s=time.perf_counter() - t0),
@@ -1082,6 +1095,16 @@ class _Run:
                 if e.action in ("updated", "kept") and e.parents
             }
             pending = [renumber[q] for q in pending if q in renumber]
+            missed = {renumber[q]: d for q, d in missed.items() if q in renumber}
+            pushes = {renumber[q]: n for q, n in pushes.items() if q in renumber}
+            follow = renumber.get(target)
+            if follow is None or belief is None or follow in belief.confirmed():
+                continue
+            pushes[follow] = pushes.get(follow, 0) + 1
+            if pushes[follow] < tc.verify_attempts:
+                pending.insert(0, follow)
+                if not p.contact:
+                    missed.setdefault(follow, []).append(direction)
         return "confirmed"
 
 

@@ -85,12 +85,20 @@ class TerminationConfig:
     use_belief: bool = True
     # With use_belief: confirmed segments get no verification push of their own.
     skip_confirmed: bool = True
+    # Addition (with use_belief): a verification push after which its segment is still
+    # not confirmed (no cluster moved it, or its mask changed) tested nothing: the
+    # segment is pushed again, up to this many pushes in all. The next push is longer
+    # after contact without motion (the belief's retry factor) and comes from another
+    # side after a push that touched nothing. 1: one push per segment, as printed.
+    verify_attempts: int = 1
 
     def __post_init__(self) -> None:
         if self.n_compare < 1:
             raise ValueError(f"n_compare must be >= 1, got {self.n_compare}")
         if not 0.0 <= self.tau_converge < 1.0:
             raise ValueError(f"tau_converge must be in [0, 1), got {self.tau_converge}")
+        if self.verify_attempts < 1:
+            raise ValueError(f"verify_attempts must be >= 1, got {self.verify_attempts}")
         if self.unexplained_attempts < 1:
             raise ValueError(f"unexplained_attempts must be >= 1, got {self.unexplained_attempts}")
         for name in (
