@@ -115,6 +115,27 @@ def test_magnitude_criterion_splits_equal_directions() -> None:
     assert cluster_flow(flow, config=ClusterConfig(tau_m=3.5)).max() == 1
 
 
+def test_a_relative_magnitude_bound_keeps_a_fast_rolling_body_whole() -> None:
+    # A disc rolling fast: flow 12 px at its leading edge falling to 6 px at its trailing
+    # edge, 6 px over 60 px, i.e. 0.4 px between lattice neighbours 4 px apart. Eq. (3)'s
+    # fixed bound admits that, but not the 1.2 px steps of a flow field twice as steep.
+    body = disc((W / 2, H / 2), 30)
+    xx = np.mgrid[0:H, 0:W][1].astype(np.float32)
+    flow = np.zeros((H, W, 2), np.float32)
+    speed = 9.0 + 0.2 * (xx - W / 2)  # 3 px (trailing) to 15 px (leading)
+    flow[..., 0] = np.where(body, speed, 0.0)
+    steep = flow.copy()
+    steep[..., 0] = np.where(body, 9.0 + 0.3 * (xx - W / 2), 0.0)  # 1.2 px per 4 px
+    fixed = ClusterConfig(compensate_camera=False)
+    assert cluster_flow(flow, config=fixed).max() == 1
+    assert cluster_flow(steep, config=fixed).max() != 1  # cut into bands, or all noise
+    relative = ClusterConfig(compensate_camera=False, tau_m_rel=0.1)
+    whole = cluster_flow(steep, config=relative)
+    assert whole.max() == 1 and (whole[body] > 0).mean() > 0.95
+    with pytest.raises(ValueError, match="tau_m_rel"):
+        ClusterConfig(tau_m_rel=-0.1)
+
+
 def test_neighbour_graph_is_exactly_the_conjunction_of_eqs_2_to_4() -> None:
     rng = np.random.default_rng(0)
     step = 4

@@ -62,6 +62,14 @@ class ClusterConfig:
 
     tau_d: float = 8.5  # τ_d, Eq. (2): points closer than this are neighbours, pixels
     tau_m: float = 1.0  # τ_M, Eq. (3): max flow-magnitude difference of neighbours, pixels
+    # Addition (not in the paper; 0 = Eq. (3) as printed): neighbours may differ in flow
+    # magnitude by τ_M + tau_m_rel * (the larger of their magnitudes). A rolling or
+    # turning object's flow changes across it in proportion to its speed; a fixed τ_M
+    # cuts a fast-moving one into pieces below the smallest object, and nothing of it
+    # becomes a segment. Off by default: at 0.1 (tuning seeds 0-29, IoU) ycb-more rose
+    # 0.403 -> 0.420 and YCB 0.671 -> 0.678, but Rocks fell 0.772 -> 0.754 and GrassMoss
+    # 0.740 -> 0.730 (neighbours pushed at similar speeds joined).
+    tau_m_rel: float = 0.0
     tau_a: float = 0.35  # τ_A, Eq. (4): max circular flow-angle difference of neighbours, rad
     min_samples: int = 8  # DBSCAN core-point neighbourhood size, the point itself included
     grid_step: int = 4  # subsampling stride of the clustered grid, pixels
@@ -108,6 +116,7 @@ class ClusterConfig:
             )
         for name in (
             "tau_m",
+            "tau_m_rel",
             "tau_a",
             "min_motion_px",
             "photometric_margin",
@@ -572,10 +581,12 @@ def _lattice_edges(
             b = index[dr:, max(0, dc) : gw - max(0, -dc)]
             both = (a >= 0) & (b >= 0)
             pa, pb = a[both], b[both]
-            dm = np.abs(magnitude[pa] - magnitude[pb])
+            ma, mb = magnitude[pa], magnitude[pb]
+            dm = np.abs(ma - mb)
+            tau_m = config.tau_m + config.tau_m_rel * np.maximum(ma, mb)
             da = np.abs(angle[pa] - angle[pb]) % (2 * np.pi)
             da = np.minimum(da, 2 * np.pi - da)
-            ok = (dm < config.tau_m) & (da <= config.tau_a)  # Eqs. (3) and (4)
+            ok = (dm < tau_m) & (da <= config.tau_a)  # Eqs. (3) and (4)
             src_parts += [pa[ok], pb[ok]]
             dst_parts += [pb[ok], pa[ok]]
             dist_parts += [np.full(2 * int(ok.sum()), dist)]
