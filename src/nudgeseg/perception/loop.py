@@ -1063,8 +1063,7 @@ class _Run:
             target = pending.pop(0)
             mask = self.labels == target
             # A repeated push is longer after contact without motion (the belief's factor).
-            again = belief is not None and pushes.get(target, 0) > 0
-            factor = belief.retry_factor if belief is not None and again else 1.0
+            factor = belief.retry_factor if belief is not None and pushes.get(target) else 1.0
             t0 = time.perf_counter()
             point, direction = verification_nudge(
                 mask,

@@ -63,11 +63,12 @@ class TerminationConfig:
     unexplained_gap_px: int = 6  # segments are grown this much before they are removed, px
     unexplained_open_radius_px: int = 7  # opening that removes slivers between them, px
     # Smallest unexplained region worth a nudge, px: the smallest object the loop keeps
-    # (NudgeSegConfig.min_object_area_px). At 1500 px the thin and small objects of
-    # ycb-more (a clamp of 1100 px, a screwdriver of 1600 px seen partly) were never
-    # pushed; at 800, tuning seeds 0-29 (IoU): ycb-more 0.403 -> 0.432 (never moved in
-    # the pile 9.4 -> 4.2 % of the objects), Rocks 0.772 -> 0.795, GrassMoss 0.740 ->
-    # 0.755, YCB 0.671 -> 0.676, for +0.9 nudges on GrassMoss and +1.3 on ycb-more.
+    # (NudgeSegConfig.min_object_area_px; change both together). At 1500 px the thin
+    # and small objects of ycb-more (a clamp of 1100 px, a screwdriver of 1600 px seen
+    # partly) were never pushed; at 800, tuning seeds 0-29 (IoU): ycb-more 0.403 ->
+    # 0.432 (never moved in the pile 9.4 -> 4.2 % of the objects), Rocks 0.772 ->
+    # 0.795, GrassMoss 0.740 -> 0.755, YCB 0.671 -> 0.676, for +0.9 nudges on
+    # GrassMoss and +1.3 on ycb-more.
     unexplained_min_area_px: int = 800
     # A verification push that touched nothing tested nothing: it is tried again from
     # another side, up to this many pushes per region (1 = no retry).
