@@ -332,7 +332,8 @@ class _ArrayServo:
     it was before the servo moved onto Python floats (the reference it must equal)."""
 
     @staticmethod
-    def step_towards(servo, target) -> None:  # type: ignore[no-untyped-def]
+    def advance(servo, target, tip):  # type: ignore[no-untyped-def]
+        """One step from the state read afresh (``tip`` unused); the new tip position."""
         w, cfg = servo.world, servo.config
         dt = w.config.timestep_s
         target = np.asarray(target, dtype=np.float64)
@@ -345,20 +346,22 @@ class _ArrayServo:
         limit = cfg.force_limit_n
         w.set_tool_force(np.minimum(np.maximum(f, -limit), limit))
         w.step()
+        return w.tool_tip().tolist()
 
 
 @pytest.mark.parametrize("body", ["arm", "quadrotor"])
 def test_the_servo_on_floats_moves_the_world_exactly_as_the_array_law(
     body: str, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """The servo's per-step law is written on Python floats for speed; the pile it pushes
-    must end where the numpy form of the same law leaves it, to the last bit."""
+    """The servo's per-step law is written on Python floats for speed, on live views of
+    the tool's state read once a step; the pile it pushes must end where the numpy form
+    of the same law, reading the state afresh, leaves it, to the last bit."""
     from nudgeseg.sim import tool
 
     def pushed(reference: bool) -> np.ndarray:
         world = _world("rocks", 5)
         if reference:
-            monkeypatch.setattr(tool.PIDServo, "step_towards", _ArrayServo.step_towards)
+            monkeypatch.setattr(tool.PIDServo, "_advance", _ArrayServo.advance)
         else:
             monkeypatch.undo()
         centres = world.object_poses()[:, :3, 3]

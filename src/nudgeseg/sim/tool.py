@@ -88,6 +88,7 @@ class PIDServo:
         self._integral = [0.0, 0.0, 0.0]
         self._phase = rng.uniform(0, 2 * np.pi, size=(3, 3))
         self._freq = config.hover_frequency_hz * rng.uniform(0.6, 1.6, size=(3, 3))
+        self._tip, self._vel, self._ctrl = world.tool_views()
 
     def reset(self) -> None:
         """Forget the integral term (after a transit)."""
@@ -101,23 +102,36 @@ class PIDServo:
 
     def step_towards(self, target: NDArray[np.float64] | list[float]) -> None:
         """One physics step of the PID law towards set-point ``target`` (3,)."""
+        self._advance(list(target), self._tip.tolist())
+
+    def _advance(self, target: list[float], tip: list[float]) -> list[float]:
+        """One physics step of the PID law towards ``target`` from the tip position
+        ``tip`` (the tool's position now); returns the tip position after the step.
+
+        This runs once per physics step (~4000 per nudge), so the law is written on
+        Python floats, axis by axis, on live views of the tool's state: the same IEEE
+        operations in the same order as the array form (e = target - tip;
+        I = clip(I + e dt, +-0.01); f = kp e + ki I - kd v; clip(f, +-limit)), at a
+        tenth of the time of numpy on 3-vectors. ``tip`` is what the previous step
+        returned, so the position is read once per step.
+        """
         w, cfg = self.world, self.config
-        dt = w.config.timestep_s
         if cfg.hover_amplitude_m > 0:
             target = (np.asarray(target) + self._disturbance(w.time)).tolist()
-        # This runs once per physics step (~4000 per nudge), so the law is written on
-        # Python floats, axis by axis: the same IEEE operations in the same order as the
-        # array form (e = target - tip; I = clip(I + e dt, +-0.01); f = kp e + ki I - kd v;
-        # clip(f, +-limit)), at a fifth of the time of numpy on 3-vectors.
-        tip, vel = w.tool_state()
-        kp, ki, kd, limit = cfg.kp, cfg.ki, cfg.kd, cfg.force_limit_n
-        integral, force = self._integral, [0.0, 0.0, 0.0]
+        dt, kp, ki, kd, limit = w.config.timestep_s, cfg.kp, cfg.ki, cfg.kd, cfg.force_limit_n
+        vel, integral = self._vel.tolist(), self._integral
+        force = [0.0, 0.0, 0.0]
         for k in range(3):
             e = target[k] - tip[k]
-            integral[k] = min(max(integral[k] + e * dt, -0.01), 0.01)
-            force[k] = min(max(kp * e + ki * integral[k] - kd * vel[k], -limit), limit)
-        w.set_tool_force(force)
+            i = integral[k] + e * dt
+            # min(max(x, lo), hi), spelled out: the builtins cost more than the law
+            i = -0.01 if i < -0.01 else (0.01 if i > 0.01 else i)
+            integral[k] = i
+            f = kp * e + ki * i - kd * vel[k]
+            force[k] = -limit if f < -limit else (limit if f > limit else f)
+        self._ctrl[:] = force
         w.step()
+        return self._tip.tolist()
 
     def track(self, path: NDArray[np.float64]) -> float:
         """Follow set-points ``path`` (N, 3), one per physics step, then hold the last one
@@ -125,12 +139,13 @@ class PIDServo:
         w, cfg = self.world, self.config
         hold = int(round(cfg.settle_s / w.config.timestep_s))
         targets = path.tolist()
+        tip = self._tip.tolist()
         tips = []
         for target in targets:
-            self.step_towards(target)
-            tips.append(w.tool_state()[0])
+            tip = self._advance(target, tip)
+            tips.append(tip)
         for _ in range(hold):
-            self.step_towards(targets[-1])
+            tip = self._advance(targets[-1], tip)
         w.set_tool_force(np.zeros(3))
         return _rms_distance(path, tips)
 
@@ -147,12 +162,13 @@ class PIDServo:
         s, touched, s_contact = 0.0, False, 0.0
         (x0, y0, z0), (dx, dy, dz) = start.tolist(), d.tolist()
         targets, tips = [], []
+        tip = self._tip.tolist()
         while s < travel_end:
             s = min(s + step, travel_end)
             target = [x0 + s * dx, y0 + s * dy, z0 + s * dz]
-            self.step_towards(target)
+            tip = self._advance(target, tip)
             targets.append(target)
-            tips.append(w.tool_state()[0])
+            tips.append(tip)
             if not touched and w.tool_in_contact():
                 touched, s_contact = True, s
                 travel_end = min(travel_end, s + distance_m)

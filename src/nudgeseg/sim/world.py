@@ -408,6 +408,8 @@ class TabletopWorld:
         body_label = np.zeros(m.nbody, dtype=np.uint16)
         body_label[self._body_ids] = np.arange(1, len(groups) + 1, dtype=np.uint16)
         self._geom_label = np.append(body_label[m.geom_bodyid], np.uint16(0))
+        # Bounding radii, asked at every settling check (their vertices are fixed).
+        self._radii = [g.radius for g in groups]
         self._renderer: OffscreenRenderer | None = None
         self.park_tool()
         self._drop_pile(rng)
@@ -454,10 +456,11 @@ class TabletopWorld:
         """Largest linear speed (m/s) and largest rotational surface speed (angular speed
         times bounding radius, m/s) over all objects."""
         lin, surf = 0.0, 0.0
-        for d, g in zip(self._free_dof, self.groups, strict=True):
-            v = self.data.qvel[d : d + 6]
+        qvel = self.data.qvel
+        for d, radius in zip(self._free_dof, self._radii, strict=True):
+            v = qvel[d : d + 6]
             lin = max(lin, float(np.linalg.norm(v[:3])))
-            surf = max(surf, float(np.linalg.norm(v[3:])) * g.radius)
+            surf = max(surf, float(np.linalg.norm(v[3:])) * radius)
         return lin, surf
 
     def tool_tip(self) -> NDArray[np.float64]:
@@ -472,6 +475,21 @@ class TabletopWorld:
         """Tool tip position (m) and velocity (m/s) as two lists of three floats: the
         servo's per-step read, without the arrays :meth:`tool_tip` builds."""
         return self.data.qpos[self._tool_q].tolist(), self.data.qvel[self._tool_v].tolist()
+
+    def tool_views(self) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+        """Live views of the tool tip's position, velocity and motor forces in ``data``
+        (three ``(3,)`` arrays that follow every step): the servo's per-step access."""
+        views = (
+            self.data.qpos[self._tool_q],
+            self.data.qvel[self._tool_v],
+            self.data.ctrl[self._tool_u],
+        )
+        if not all(
+            np.shares_memory(v, b)
+            for v, b in zip(views, (self.data.qpos, self.data.qvel, self.data.ctrl), strict=True)
+        ):
+            raise RuntimeError("the tool's joints and motors are not contiguous in the model")
+        return views
 
     def set_tool_force(self, force: NDArray[np.float64] | list[float]) -> None:
         """Command the tool motors with a world-frame force ``(3,)``, newtons."""
@@ -508,7 +526,7 @@ class TabletopWorld:
         pile as rocks do.
         """
         cfg = self.config
-        radii = np.array([g.radius for g in self.groups])
+        radii = np.array(self._radii)
         spread = cfg.pile_radius_m * np.sqrt(max(1.0, float(np.median(radii)) / 0.03))
         # Objects not yet dropped wait far away on the (infinite) collision plane.
         for k, r in enumerate(radii):
@@ -520,7 +538,7 @@ class TabletopWorld:
             xy = rad * np.array([np.cos(ang), np.sin(ang)])
             quat = _rest_orientation(group, rng)
             lo = _lowest_point(group, quat)
-            top = self._pile_top(xy, group.radius)
+            top = self._pile_top(xy, self._radii[k])
             pos = np.array([xy[0], xy[1], top - lo + 0.004])
             self._set_object(k, pos, quat)
             mujoco.mj_forward(self.model, self.data)
