@@ -500,3 +500,23 @@ def test_to_dict_is_json_with_nan_as_none():
     assert d["gt_labels"] == [1, 2]
     assert json.loads(json.dumps(d, allow_nan=False)) == d
     assert set(d) == {f.name for f in dataclasses.fields(SegmentationScores)}
+
+
+@pytest.mark.parametrize(
+    "image",
+    [
+        np.array([[3, 1], [1, 0]], np.uint16),
+        np.random.default_rng(0).integers(0, 40, (30, 20)).astype(np.int64),
+        np.array([[-2, 5], [5, 7]], np.int32),  # negative labels: the np.unique path
+        np.array([[0, (1 << 21)], [3, 3]], np.int64),  # beyond the lookup table
+    ],
+)
+def test_unique_inverse_is_np_unique_with_the_image_shape(image: np.ndarray) -> None:
+    from nudgeseg.eval.metrics import unique_inverse
+
+    values, inverse = unique_inverse(image)
+    want_values, want_inverse = np.unique(image, return_inverse=True)
+    assert values.dtype == image.dtype and np.array_equal(values, want_values)
+    assert inverse.shape == image.shape
+    assert np.array_equal(inverse, want_inverse.reshape(image.shape))
+    assert np.array_equal(values[inverse], image)

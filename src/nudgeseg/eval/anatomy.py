@@ -68,7 +68,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from nudgeseg.eval.metrics import DR_HIGH, DR_LOW, match_segments
+from nudgeseg.eval.metrics import DR_HIGH, DR_LOW, match_segments, unique_inverse
 
 __all__ = [
     "NUDGE_OUTCOMES",
@@ -282,8 +282,8 @@ def best_segments(
     p, g = _check_labels(pred, "pred"), _check_labels(gt, "gt")
     if p.shape != g.shape:
         raise ValueError(f"pred and gt must have the same shape, got {p.shape} and {g.shape}")
-    pu, pi = np.unique(p, return_inverse=True)
-    gu, gi = np.unique(g, return_inverse=True)
+    pu, pi = unique_inverse(p)
+    gu, gi = unique_inverse(g)
     table = np.bincount(pi.ravel() * gu.size + gi.ravel(), minlength=pu.size * gu.size)
     table = table.reshape(pu.size, gu.size)
     table[pu == 0, :] = 0  # background is no segment

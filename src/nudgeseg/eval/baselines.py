@@ -56,7 +56,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy import ndimage
 
-from nudgeseg.eval.metrics import best_over_time, score_segmentation
+from nudgeseg.eval.metrics import best_over_time, score_segmentation, unique_inverse
 
 __all__ = [
     "FROZEN_PARAMS",
@@ -201,8 +201,7 @@ def drop_border_segments(labels: NDArray[np.integer]) -> NDArray[np.uint16]:
     lab = np.asarray(labels)
     if lab.ndim != 2 or not np.issubdtype(lab.dtype, np.integer) or lab.size == 0:
         raise ValueError(f"labels must be a non-empty (H, W) integer array, got {lab.shape}")
-    values, index = np.unique(lab, return_inverse=True)
-    index = index.reshape(lab.shape)
+    values, index = unique_inverse(lab)
     border = np.unique(np.concatenate([index[0], index[-1], index[:, 0], index[:, -1]]))
     keep = np.ones(values.size, dtype=bool)
     keep[border] = False

@@ -98,6 +98,7 @@ __all__ = [
     "default_min_visible_px",
     "match_segments",
     "score_segmentation",
+    "unique_inverse",
 ]
 
 DR_LOW = 0.5  # τ of DR_50, Sec. III-B
@@ -400,6 +401,24 @@ def _check_label_image(a: Any, name: str) -> NDArray[np.integer]:
                 f"{name} has negative labels (min {low}); 0 is background, 1..K segments"
             )
     return a
+
+
+def unique_inverse(img: NDArray[np.integer]) -> tuple[NDArray[Any], NDArray[np.intp]]:
+    """``np.unique(img, return_inverse=True)`` of a label image: the sorted labels present
+    and, for every pixel, the index of its label among them (``img``'s shape). Labels
+    ``0..2**20`` go through a lookup table in O(N) instead of a sort (the same values);
+    negative or larger ones fall back to ``np.unique``."""
+    a = np.asarray(img)
+    if a.size and np.issubdtype(a.dtype, np.integer):
+        low, top = int(a.min()), int(a.max())
+        if low >= 0 and top <= _LUT_MAX_LABEL:
+            present = np.bincount(a.ravel().astype(np.intp, copy=False), minlength=1) > 0
+            values = np.flatnonzero(present)
+            lut = np.zeros(top + 1, dtype=np.intp)
+            lut[values] = np.arange(values.size)
+            return values.astype(a.dtype), lut[a]
+    values, inverse = np.unique(a, return_inverse=True)
+    return values, inverse.reshape(a.shape).astype(np.intp)
 
 
 def _compact(img: NDArray[np.integer]) -> tuple[NDArray[np.int64], NDArray[np.int64], Any]:
