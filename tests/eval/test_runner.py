@@ -149,6 +149,26 @@ def test_plan_groups_passive_methods_with_the_nudgeseg_interaction() -> None:
         plan_jobs([Block(("rocks",), ("bogus",))], trials=1, settings=SMALL)
 
 
+def test_plan_runs_each_scene_with_all_its_methods_and_noises_in_a_row() -> None:
+    """Workers keep the last scenes they built (reuse_scene): the plan must come scene
+    by scene, whatever order the blocks list sequences and noises in."""
+    blocks = [
+        Block(("rocks", "grassmoss"), ("nudgeseg", "paper")),
+        Block(("grassmoss",), ("nudgeseg",), (NoiseSetting(eps_angle_deg=10.0),)),
+    ]
+    jobs = plan_jobs(blocks, trials=2, settings=SMALL)
+    scenes = [(j.trial, j.sequence.name) for j in jobs]
+    runs = [scenes[0]] + [b for a, b in zip(scenes, scenes[1:], strict=False) if a != b]
+    assert runs == [(0, "rocks"), (0, "grassmoss"), (1, "rocks"), (1, "grassmoss")]
+    assert [
+        (j.noise.key, j.methods) for j in jobs if (j.trial, j.sequence.name) == (0, "grassmoss")
+    ] == [
+        ("none", ("nudgeseg",)),
+        ("none", ("paper",)),
+        ("A10", ("nudgeseg",)),
+    ]
+
+
 def test_all_covers_every_table(ycb_dir: Path) -> None:
     blocks = all_tables_blocks()
     settings = dataclasses.replace(SMALL, ycb_dir=str(ycb_dir))

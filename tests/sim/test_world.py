@@ -327,6 +327,53 @@ def test_the_probe_advances_until_it_touches_an_object_well_beyond_the_start() -
     assert push.pushed_m == pytest.approx(0.005, abs=1e-3)
 
 
+def test_a_fork_continues_exactly_as_its_parent_would_and_leaves_it_alone() -> None:
+    from nudgeseg.sim.tool import EMBODIMENTS, nudge
+
+    def push_and_look(world: TabletopWorld) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        centres = world.object_poses()[:, :3, 3]
+        start = centres.mean(axis=0)[:2] - np.array([0.08, 0.0])
+        cfg, rng = EMBODIMENTS["arm"], np.random.default_rng(0)
+        nudge(world, start, np.array([1.0, 0.2]), 0.02, config=cfg, rng=rng)
+        world.settle(max_s=2.0)
+        seen = world.render(world.config.camera.viewing_pose())
+        return world.object_poses(), seen.gray, seen.labels
+
+    parent = _world("rocks", 5)
+    before = parent.object_poses()
+    first, second = parent.fork(), parent.fork()
+    a, b = push_and_look(first), push_and_look(second)
+    assert not np.array_equal(a[0], before)  # the push moved something in the fork
+    assert np.array_equal(parent.object_poses(), before)  # ... and nothing in the parent
+    for x, y in zip(a, b, strict=True):
+        assert np.array_equal(x, y)
+    first.close()  # a fork leaves the shared renderer open
+    assert np.array_equal(push_and_look(parent)[1], a[1])  # the parent itself, last
+    fresh = push_and_look(_world("rocks", 5))  # and a world built anew agrees
+    for x, y in zip(a, fresh, strict=True):
+        assert np.array_equal(x, y)
+
+
+def test_reused_scenes_are_built_once_per_process(monkeypatch: pytest.MonkeyPatch) -> None:
+    from nudgeseg.sim import scene
+
+    builds: list[int] = []
+    real = scene.build_world
+    monkeypatch.setattr(scene, "_scenes", type(scene._scenes)())
+    monkeypatch.setattr(
+        scene, "build_world", lambda *a, **k: builds.append(k["seed"]) or real(*a, **k)
+    )
+    w1, _ = make_world("rocks", 5, config=SMALL, reuse=True)
+    w2, _ = make_world("rocks", 5, config=SMALL, reuse=True)
+    assert builds == [5] and w1 is not w2 and w1.data is not w2.data
+    assert np.array_equal(w1.object_poses(), w2.object_poses())
+    for seed in (6, 7):  # more scenes than the cache holds push the first one out
+        make_world("rocks", seed, config=SMALL, reuse=True)
+    make_world("rocks", 5, config=SMALL, reuse=True)
+    make_world("rocks", 5, config=SMALL)  # without reuse: always built
+    assert builds == [5, 6, 7, 5, 5] and len(scene._scenes) == scene.SCENE_CACHE_SIZE
+
+
 class _ArrayServo:
     """The PID law of :class:`nudgeseg.sim.tool.PIDServo` written on numpy 3-vectors, as
     it was before the servo moved onto Python floats (the reference it must equal)."""

@@ -266,6 +266,10 @@ def plan_jobs(
             if passive:
                 head = ("nudgeseg",) if "nudgeseg" in todo else ()
                 jobs.append(Job(seq, t, noise, head + tuple(passive), settings))
+    # Scene by scene: all methods and flow noises of one trial's scene in a row, so that
+    # a worker builds each scene once and runs the others from its copy (reuse_scene).
+    order = {name: i for i, name in enumerate(seq_by_name)}
+    jobs.sort(key=lambda j: (j.trial, order[j.sequence.name]))
     return jobs
 
 
@@ -400,8 +404,8 @@ def _active_with_pictures(spec: Any, folder: Path) -> tuple[Any, str | None]:
     try:
         folder = _fresh_dir(folder)
     except OSError as exc:
-        return run_trial(spec), f"{type(exc).__name__}: {exc}"
-    outcome = run_trial(spec, out=folder, step_pictures=False)
+        return run_trial(spec, reuse_scene=True), f"{type(exc).__name__}: {exc}"
+    outcome = run_trial(spec, out=folder, step_pictures=False, reuse_scene=True)
     if outcome.write_error is not None:
         return outcome, outcome.write_error
     try:
@@ -449,7 +453,7 @@ def execute_job(job: Job, out: str | Path) -> list[dict[str, Any]]:
     if shared_error is None:
         try:
             if shared is None:
-                shared = run_trial(method_spec("nudgeseg", base))
+                shared = run_trial(method_spec("nudgeseg", base), reuse_scene=True)
             frames = interaction_frames(shared)
         except Exception as exc:  # noqa: BLE001
             shared_error = exc

@@ -310,6 +310,7 @@ def run_trial(
     progress: bool = False,
     step_pictures: bool = True,
     record: str | Path | None = None,
+    reuse_scene: bool = False,
 ) -> TrialOutcome:
     """Build the scene, run NudgeSeg through the simulated robot, score the result.
 
@@ -318,12 +319,20 @@ def run_trial(
     every nudge (about 1.7 MB each at 800x600; ``run.gif`` still shows every step).
     With ``record`` (a new or empty folder) every frame, camera move and nudge is also
     written there as a recording with ground-truth labels
-    (:mod:`nudgeseg.robot.recording`), which ``nudgeseg segment`` replays.
+    (:mod:`nudgeseg.robot.recording`), which ``nudgeseg segment`` replays. With
+    ``reuse_scene`` the settled scene is kept in this process for the next trial of the
+    same scene (another method, another flow noise): see ``make_world``'s ``reuse``; the
+    results are the same to the last bit.
     """
     t0 = time.perf_counter()
     world_cfg = spec.world
     world, faults = make_world(
-        spec.objects, spec.seed, count=spec.count, ycb_dir=spec.ycb_dir, config=world_cfg
+        spec.objects,
+        spec.seed,
+        count=spec.count,
+        ycb_dir=spec.ycb_dir,
+        config=world_cfg,
+        reuse=reuse_scene,
     )
     try:
         robot = SimRobot(world, spec.robot, seed=spec.seed)

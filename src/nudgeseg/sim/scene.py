@@ -3,10 +3,18 @@
 from __future__ import annotations
 
 import dataclasses
+from collections import OrderedDict
 from pathlib import Path
+from typing import Any
 
 from nudgeseg.sim.objects import resolve_object_set
 from nudgeseg.sim.world import TabletopWorld, WorldConfig, build_world
+
+# Settled scenes kept per process for ``make_world(..., reuse=True)``, most recent last.
+# Two cover an evaluation: its jobs come scene by scene (all methods and flow noises of
+# one trial's scene in a row), and two workers share them.
+SCENE_CACHE_SIZE = 2
+_scenes: OrderedDict[Any, tuple[TabletopWorld, list[str]]] = OrderedDict()
 
 
 def make_world(
@@ -18,6 +26,7 @@ def make_world(
     config: WorldConfig | None = None,
     on_fault: str = "retry",
     max_attempts: int = 5,
+    reuse: bool = False,
 ) -> tuple[TabletopWorld, list[str]]:
     """Build and settle a pile of ``objects`` for ``seed``.
 
@@ -30,6 +39,11 @@ def make_world(
     ycb_dir : the folder the YCB sets read (else ``$NUDGESEG_YCB_DIR``).
     config : world settings; a camera distance of None takes the object set's.
     on_fault, max_attempts : see :func:`~nudgeseg.sim.world.build_world`.
+    reuse : keep the settled scene in this process (the last ``SCENE_CACHE_SIZE``) and
+        hand out a :meth:`~nudgeseg.sim.world.TabletopWorld.fork` of it: a later call
+        with the same arguments gets the same scene without building it again, in the
+        same state to the last bit. For running several methods on one scene; the
+        files of ``objects`` are read once.
 
     Returns
     -------
@@ -44,10 +58,22 @@ def make_world(
         cfg = dataclasses.replace(cfg, camera=cam)
     cfg.validate()
     mts = cfg.max_texture_size
-    return build_world(
+    key = (objects, str(folder), seed, count, cfg, on_fault, max_attempts)
+    if reuse and key in _scenes:
+        _scenes.move_to_end(key)
+        world, faults = _scenes[key]
+        return world.fork(), list(faults)
+    world, faults = build_world(
         lambda rng: oset.sample(rng, count=count, folder=folder, max_texture_size=mts),
         seed=seed,
         config=cfg,
         max_attempts=max_attempts,
         on_fault=on_fault,
     )
+    if not reuse:
+        return world, faults
+    _scenes[key] = (world, list(faults))
+    while len(_scenes) > SCENE_CACHE_SIZE:
+        # Dropped, not closed: a fork still in use keeps the shared renderer alive.
+        _scenes.popitem(last=False)
+    return world.fork(), faults

@@ -7,6 +7,7 @@ tool tip, the camera) so that no caller indexes ``qpos`` by hand.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import functools
 import os
@@ -411,6 +412,7 @@ class TabletopWorld:
         # Bounding radii, asked at every settling check (their vertices are fixed).
         self._radii = [g.radius for g in groups]
         self._renderer: OffscreenRenderer | None = None
+        self._owns_renderer = True  # False in a fork: the renderer is its parent's
         self.park_tool()
         self._drop_pile(rng)
         self.settle(max_s=config.settle_max_s, fault=True)
@@ -632,11 +634,8 @@ class TabletopWorld:
 
     def render(self, camera_pose: NDArray[np.float64], *, labels: bool = True) -> Rendered:
         """Render the scene from ``camera_pose`` (camera-to-world, OpenCV axes)."""
-        cam = self.config.camera
-        if self._renderer is None:
-            self._renderer = OffscreenRenderer(self.model, cam.width, cam.height)
         self._set_camera(camera_pose)
-        rgb, depth, geom_ids = self._renderer.render(self.data, self._cam_id, labels=labels)
+        rgb, depth, geom_ids = self._offscreen().render(self.data, self._cam_id, labels=labels)
         far = 0.99 * self.model.vis.map.zfar * self.model.stat.extent
         depth = np.where(depth >= far, np.float32(np.inf), depth).astype(np.float32)
         lab = (
@@ -659,11 +658,35 @@ class TabletopWorld:
             img = img + rng.normal(0.0, cam.noise_std, size=img.shape).astype(np.float32)
         return np.clip(np.rint(img), 0, 255).astype(np.uint8)
 
+    def _offscreen(self) -> OffscreenRenderer:
+        if self._renderer is None:
+            cam = self.config.camera
+            self._renderer = OffscreenRenderer(self.model, cam.width, cam.height)
+        return self._renderer
+
+    def fork(self) -> TabletopWorld:
+        """A world in this one's present state that shares its model and renderer:
+        stepping, pushing or rendering the fork leaves this one as it is.
+
+        The state is copied whole (``mj_copyData``: positions, velocities, contacts,
+        warm starts, sleep), so a fork continues exactly as this world would: what it
+        then simulates and renders is bit for bit what this world would have. Building
+        and settling a scene costs 0.2-0.9 s and its renderer 0.1-0.2 s; evaluation
+        runs several methods on one scene from forks of one settled world
+        (:func:`nudgeseg.sim.scene.make_world` with ``reuse``). The model must not be
+        changed while forks are in use, and one thread at a time renders.
+        """
+        child = copy.copy(self)
+        child.data = copy.copy(self.data)
+        child._renderer = self._offscreen()
+        child._owns_renderer = False
+        return child
+
     def close(self) -> None:
-        """Release the renderer."""
-        if self._renderer is not None:
+        """Release the renderer (a fork leaves its parent's alone)."""
+        if self._renderer is not None and self._owns_renderer:
             self._renderer.close()
-            self._renderer = None
+        self._renderer = None
 
 
 def build_world(
