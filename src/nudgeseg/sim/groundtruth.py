@@ -62,11 +62,17 @@ def ground_truth_flow(
     for b in range(k):
         motions[b + 1] = dst.object_poses[b] @ np.linalg.inv(src.object_poses[b])
     cam = np.linalg.inv(dst.camera_pose)[None] @ motions @ src.camera_pose[None]
-    pj = np.empty_like(pc)
+    # The pixels of each body, in raster order, from one stable sort of the labels
+    # (instead of a full-image mask per body): the same rows as ``pc[labels == b]``.
+    flat = src.labels.ravel()
+    order = np.argsort(flat, kind="stable")
+    ends = np.cumsum(np.bincount(flat, minlength=k + 1))
+    pcf, pj = pc.reshape(-1, 3), np.empty_like(pc)
+    pjf = pj.reshape(-1, 3)
     for b in range(k + 1):
-        sel = src.labels == b
-        if np.any(sel):
-            pj[sel] = pc[sel] @ cam[b, :3, :3].T + cam[b, :3, 3]
+        idx = order[(ends[b - 1] if b else 0) : ends[b]]
+        if idx.size:
+            pjf[idx] = pcf[idx] @ cam[b, :3, :3].T + cam[b, :3, 3]
     zj = pj[..., 2]
     with np.errstate(divide="ignore", invalid="ignore"):
         uj = intrinsics.fx * pj[..., 0] / zj + intrinsics.cx
