@@ -290,3 +290,19 @@ def test_report_without_anatomy_has_no_section(tmp_path: Path) -> None:
     md = rep.markdown.read_text()
     assert "Failure anatomy" not in md and "### Table II (a)" in md
     assert "class='anatomy'" not in rep.html.read_text()
+
+
+def test_anatomy_rows_of_flow_noises_come_in_table_iii_order(tmp_path: Path) -> None:
+    """Whatever order the result lines came in (workers finish in any order)."""
+    rf = ResultsFile(tmp_path / RESULTS_NAME)
+    a = _anatomy({"well": 1}, {"moved_something_new": 1})
+    noises = ["A20", "M5", "none", "A10"]
+    rf.append([_row("grassmoss", 0, "nudgeseg", 0.5, noise=n, anatomy=a) for n in noises])
+    md = write_report(tmp_path).markdown.read_text()
+    names = [r[1] for r in _section_rows(md, "Failure anatomy: ground-truth objects by class (%)")]
+    assert names == [
+        "nudgeseg",
+        "nudgeseg (noise M5)",
+        "nudgeseg (noise A10)",
+        "nudgeseg (noise A20)",
+    ]

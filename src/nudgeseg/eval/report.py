@@ -553,6 +553,13 @@ def table_failures(res: _Results) -> Table | None:
 # ------------------------------------------------------------------ failure anatomy
 
 
+def _noise_order(key: str) -> tuple[int, str]:
+    """Rows of one method: no noise first, then Table III's noise settings in its order,
+    then any other setting by name (a set's order would change from run to run)."""
+    table = [n.key for n in TABLE_III_NOISE]
+    return (table.index(key), "") if key in table else (len(table), key)
+
+
 def _anatomy_table(res: _Results, part: str, keys: Sequence[str], title: str) -> Table | None:
     """Per sequence, method and noise: the share of ``part`` ("objects" or "nudges") in
     each of ``keys``, pooled over the trials whose result line has an anatomy."""
@@ -566,7 +573,7 @@ def _anatomy_table(res: _Results, part: str, keys: Sequence[str], title: str) ->
     rows = []
     for s in res.sequences:
         for m in res.methods:
-            for n in sorted({k[2] for k in groups if k[:2] == (s, m)}, key=lambda x: x != "none"):
+            for n in sorted({k[2] for k in groups if k[:2] == (s, m)}, key=_noise_order):
                 trials = groups[(s, m, n)]
                 total = sum(int(c.get(k, 0)) for c in trials for k in keys)
                 cells = [
