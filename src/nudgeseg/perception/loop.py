@@ -817,7 +817,8 @@ class _Run:
         """Segments seen to move apart from every segment they touch."""
         pairs = touching_pairs(labels, reach_px=self.cfg.masks.adjacency_px)
         tied = {k for a, b in pairs if not self.evidence.is_distinct(a, b) for k in (a, b)}
-        return frozenset(int(k) for k in np.unique(labels) if k > 0 and k not in tied)
+        present = np.flatnonzero(np.bincount(labels.ravel(), minlength=1))
+        return frozenset(int(k) for k in present if k > 0 and k not in tied)
 
     def _unexplored(self) -> list[NDArray[np.bool_]]:
         """The parts of the pile no nudge moved and no segment explains (belief.py);

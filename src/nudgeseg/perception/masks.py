@@ -400,9 +400,15 @@ def warp_mask(
     mask = check_mask("mask", mask)
     fmap = _as_map(flow, mask)
     tgt = fmap.target[np.flatnonzero(mask)]
-    out = np.zeros(mask.shape, np.uint16)
+    out = np.zeros(mask.shape, np.uint8)
     out.ravel()[tgt[tgt >= 0]] = 1
-    _close_each(out, close_radius_px)
+    # _close_each for the one label: its window is the mask's box grown by the radius
+    # (no need to look for the segments' boxes).
+    area = bounding_box(out > 0, margin_px=close_radius_px + 1)
+    if close_radius_px > 0 and area is not None:
+        win = out[area]
+        closed = cv2.morphologyEx(win, cv2.MORPH_CLOSE, disk(close_radius_px))
+        win[(closed > 0) & (win == 0)] = 1
     return out > 0
 
 
@@ -445,16 +451,25 @@ def warp_flow(
 # ---------------------------------------------------------------------- comparisons
 
 
+# Label images are uint16: their values are counted with bincount (one pass) rather than
+# np.unique (a sort); the results are the same, in the same increasing order.
+
+
 def _areas(labels: NDArray[np.uint16]) -> dict[int, int]:
-    ids, counts = np.unique(labels[labels > 0], return_counts=True)
-    return {int(k): int(c) for k, c in zip(ids, counts, strict=True)}
+    counts = np.bincount(labels.ravel(), minlength=1)
+    ids = np.flatnonzero(counts[1:]) + 1
+    return {int(k): int(counts[k]) for k in ids}
 
 
 def _intersections(a: NDArray[np.uint16], b: NDArray[np.uint16]) -> dict[tuple[int, int], int]:
     both = (a > 0) & (b > 0)
-    codes = a[both].astype(np.int64) * 65536 + b[both].astype(np.int64)
-    ids, counts = np.unique(codes, return_counts=True)
-    return {(int(c // 65536), int(c % 65536)): int(n) for c, n in zip(ids, counts, strict=True)}
+    if not both.any():
+        return {}
+    aa, bb = a[both].astype(np.int64), b[both].astype(np.int64)
+    width = int(bb.max()) + 1
+    counts = np.bincount(aa * width + bb)
+    codes = np.flatnonzero(counts)
+    return {(int(c // width), int(c % width)): int(counts[c]) for c in codes}
 
 
 def _pair_matrix(
@@ -530,7 +545,7 @@ def mean_iou(labels_a: NDArray[np.integer], labels_b: NDArray[np.integer]) -> fl
 def relabel_sequential(labels: NDArray[np.integer]) -> NDArray[np.uint16]:
     """Map the label values present to 1..K, keeping their order; 0 stays 0."""
     labels = check_labels("labels", labels)
-    ids = np.unique(labels)
+    ids = np.flatnonzero(np.bincount(labels.ravel(), minlength=1))
     lut = np.zeros(int(ids.max()) + 1, dtype=np.uint16)
     nz = ids[ids > 0]
     lut[nz] = np.arange(1, len(nz) + 1, dtype=np.uint16)
