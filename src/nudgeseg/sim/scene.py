@@ -11,9 +11,10 @@ from nudgeseg.sim.objects import resolve_object_set
 from nudgeseg.sim.world import TabletopWorld, WorldConfig, build_world
 
 # Settled scenes kept per process for ``make_world(..., reuse=True)``, most recent last.
-# Two cover an evaluation: its jobs come scene by scene (all methods and flow noises of
-# one trial's scene in a row), and two workers share them.
-SCENE_CACHE_SIZE = 2
+# One covers an evaluation: its jobs come scene by scene (all methods and flow noises of
+# one trial's scene in a row), so a worker that takes a job of the next scene never
+# comes back to the last one. (Two cost ~150 MiB more a worker for no further hits.)
+SCENE_CACHE_SIZE = 1
 _scenes: OrderedDict[Any, tuple[TabletopWorld, list[str]]] = OrderedDict()
 
 
