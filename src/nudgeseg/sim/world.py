@@ -674,7 +674,8 @@ class TabletopWorld:
         and settling a scene costs 0.2-0.9 s and its renderer 0.1-0.2 s; evaluation
         runs several methods on one scene from forks of one settled world
         (:func:`nudgeseg.sim.scene.make_world` with ``reuse``). The model must not be
-        changed while forks are in use, and one thread at a time renders.
+        changed while forks are in use, one thread at a time renders, and the parent is
+        closed after its forks (closing a fork leaves the shared renderer open).
         """
         child = copy.copy(self)
         child.data = copy.copy(self.data)
