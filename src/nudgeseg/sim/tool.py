@@ -100,10 +100,6 @@ class PIDServo:
             return np.zeros(3)
         return a / 3.0 * np.sin(2 * np.pi * self._freq * t + self._phase).sum(axis=1)
 
-    def step_towards(self, target: NDArray[np.float64] | list[float]) -> None:
-        """One physics step of the PID law towards set-point ``target`` (3,)."""
-        self._advance(list(target), self._tip.tolist())
-
     def _advance(self, target: list[float], tip: list[float]) -> list[float]:
         """One physics step of the PID law towards ``target`` from the tip position
         ``tip`` (the tool's position now); returns the tip position after the step.

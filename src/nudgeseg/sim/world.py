@@ -473,11 +473,6 @@ class TabletopWorld:
         """Tool tip velocity ``(3,)``, m/s."""
         return self.data.qvel[self._tool_v].copy()
 
-    def tool_state(self) -> tuple[list[float], list[float]]:
-        """Tool tip position (m) and velocity (m/s) as two lists of three floats: the
-        servo's per-step read, without the arrays :meth:`tool_tip` builds."""
-        return self.data.qpos[self._tool_q].tolist(), self.data.qvel[self._tool_v].tolist()
-
     def tool_views(self) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
         """Live views of the tool tip's position, velocity and motor forces in ``data``
         (three ``(3,)`` arrays that follow every step): the servo's per-step access."""
