@@ -66,6 +66,7 @@ from nudgeseg.perception.masks import (
     Refinement,
     SegmentHistory,
     forward_map,
+    labels_present,
     merge_by_motion,
     refine_hypothesis,
     regularize,
@@ -817,8 +818,7 @@ class _Run:
         """Segments seen to move apart from every segment they touch."""
         pairs = touching_pairs(labels, reach_px=self.cfg.masks.adjacency_px)
         tied = {k for a, b in pairs if not self.evidence.is_distinct(a, b) for k in (a, b)}
-        present = np.flatnonzero(np.bincount(labels.ravel(), minlength=1))
-        return frozenset(int(k) for k in present if k > 0 and k not in tied)
+        return frozenset(int(k) for k in labels_present(labels) if k > 0 and k not in tied)
 
     def _unexplored(self) -> list[NDArray[np.bool_]]:
         """The parts of the pile no nudge moved and no segment explains (belief.py);

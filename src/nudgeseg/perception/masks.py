@@ -108,6 +108,7 @@ __all__ = [
     "refine_hypothesis",
     "iou_matrix",
     "mean_iou",
+    "labels_present",
     "relabel_sequential",
     "MotionEvidence",
     "merge_by_motion",
@@ -384,9 +385,13 @@ def _close_each(out: NDArray[np.uint16], close_radius_px: int) -> None:
         # that a one-pixel gap in a segment's outermost row stays open.
         kernel = disk(close_radius_px)
         for k, box in segment_windows(out, close_radius_px + 1, area):
-            win = out[box]
-            closed = cv2.morphologyEx((win == k).astype(np.uint8), cv2.MORPH_CLOSE, kernel)
-            win[(closed > 0) & (win == 0)] = k
+            _close_label(out[box], k, kernel)
+
+
+def _close_label(win: NDArray[np.integer], k: int, kernel: NDArray[np.uint8]) -> None:
+    """Close label ``k`` of the window ``win`` in place, filling only unlabelled pixels."""
+    closed = cv2.morphologyEx((win == k).astype(np.uint8), cv2.MORPH_CLOSE, kernel)
+    win[(closed > 0) & (win == 0)] = k
 
 
 def warp_mask(
@@ -406,9 +411,7 @@ def warp_mask(
     # (no need to look for the segments' boxes).
     area = bounding_box(out > 0, margin_px=close_radius_px + 1)
     if close_radius_px > 0 and area is not None:
-        win = out[area]
-        closed = cv2.morphologyEx(win, cv2.MORPH_CLOSE, disk(close_radius_px))
-        win[(closed > 0) & (win == 0)] = 1
+        _close_label(out[area], 1, disk(close_radius_px))
     return out > 0
 
 
@@ -453,6 +456,11 @@ def warp_flow(
 
 # Label images are uint16: their values are counted with bincount (one pass) rather than
 # np.unique (a sort); the results are the same, in the same increasing order.
+
+
+def labels_present(labels: NDArray[np.uint16]) -> NDArray[np.intp]:
+    """The label values of ``labels`` (0 included if present), increasing."""
+    return np.flatnonzero(np.bincount(labels.ravel(), minlength=1))
 
 
 def _areas(labels: NDArray[np.uint16]) -> dict[int, int]:
@@ -545,7 +553,7 @@ def mean_iou(labels_a: NDArray[np.integer], labels_b: NDArray[np.integer]) -> fl
 def relabel_sequential(labels: NDArray[np.integer]) -> NDArray[np.uint16]:
     """Map the label values present to 1..K, keeping their order; 0 stays 0."""
     labels = check_labels("labels", labels)
-    ids = np.flatnonzero(np.bincount(labels.ravel(), minlength=1))
+    ids = labels_present(labels)
     lut = np.zeros(int(ids.max()) + 1, dtype=np.uint16)
     nz = ids[ids > 0]
     lut[nz] = np.arange(1, len(nz) + 1, dtype=np.uint16)
