@@ -174,7 +174,14 @@ class NudgeSegConfig:
     # warped by the same flow, so their pixels receive vectors from here; the margin
     # covers the closing of splat holes.
     propagation_margin_px: int = 4
-    max_nudges: int = 15  # hard bound on the nudges of a run, all kinds together
+    # Hard bound on the nudges of a run, all kinds together (the paper gives none). The
+    # last nudges of a long run add little: on tuning seeds 0-29 the loop's hypothesis
+    # after nudge 12 has, averaged over YCB trials, 0.004 IoU less than its last one at
+    # 15, and single late nudges as often lower a trial's IoU as raise it. 12 against 15
+    # (IoU, nudges): YCB 0.674 / 11.1 against 0.676 / 12.8, Rocks 0.794 / 9.8 against
+    # 0.795 / 10.4, GrassMoss 0.751 / 8.4 against 0.755 / 8.9, YCB-attached 0.715 / 10.3
+    # against 0.719 / 11.4, ycb-more 0.439 / 10.1 against 0.432 / 11.0; 10 cost YCB 0.011.
+    max_nudges: int = 12
     verification: bool = True  # ablation: False stops at convergence without verifying
     propagation: bool = True  # ablation: False merges with the *unwarped* previous masks
     single_large_nudge: bool = False  # ablation (0-MMS regime): one large nudge, no repeats
