@@ -7,6 +7,8 @@ termination. Timings, memory, hosts and paths are ignored.
 
     python benchmarks/compare_results.py BEFORE_DIR AFTER_DIR
 
+A folder may hold ``results.jsonl.gz`` instead (``docs/results`` keeps the README's run so).
+
 Prints one line per differing result and a summary; exits 1 if any result differs or
 the runs share no result.
 """
@@ -14,6 +16,7 @@ the runs share no result.
 from __future__ import annotations
 
 import argparse
+import gzip
 import json
 import sys
 from pathlib import Path
@@ -25,11 +28,15 @@ IGNORED = {"seconds", "host", "pid", "finished_at", "trial_dir", "traceback", "p
 
 def load(folder: Path) -> dict[tuple[Any, ...], dict[str, Any]]:
     """The ``ok`` results of a run folder keyed by (sequence, trial, method, noise)."""
-    path = folder / "results.jsonl"
-    if not path.is_file():
-        raise SystemExit(f"no results.jsonl in {folder}")
+    path, packed = folder / "results.jsonl", folder / "results.jsonl.gz"
+    if path.is_file():
+        text = path.read_text()
+    elif packed.is_file():  # the README's run, kept in docs/results
+        text = gzip.decompress(packed.read_bytes()).decode()
+    else:
+        raise SystemExit(f"no results.jsonl (or results.jsonl.gz) in {folder}")
     out: dict[tuple[Any, ...], dict[str, Any]] = {}
-    for line in path.read_text().splitlines():
+    for line in text.splitlines():
         if not line.strip():
             continue
         row = json.loads(line)

@@ -177,7 +177,8 @@ class NudgeSegConfig:
     # Hard bound on the nudges of a run, all kinds together (the paper gives none). The
     # last nudges of a long run add little: on tuning seeds 0-29 the loop's hypothesis
     # after nudge 12 has, averaged over YCB trials, 0.004 IoU less than its last one at
-    # 15, and single late nudges as often lower a trial's IoU as raise it. 12 against 15
+    # 15 (benchmarks/iou_by_nudge.py; nudges 13-15 raised a trial's IoU 33 times and
+    # lowered it 17 times, by more than 0.05 only 2 and 3 times). 12 against 15
     # (IoU, nudges): YCB 0.674 / 11.1 against 0.676 / 12.8, Rocks 0.794 / 9.8 against
     # 0.795 / 10.4, GrassMoss 0.751 / 8.4 against 0.755 / 8.9, YCB-attached 0.715 / 10.3
     # against 0.719 / 11.4, ycb-more 0.439 / 10.1 against 0.432 / 11.0; 10 cost YCB 0.011.
