@@ -1,43 +1,38 @@
 """What each nudge of a run is worth: the IoU of the loop's hypothesis after every nudge.
 
 Runs NudgeSeg on TUNING seeds and scores the hypothesis the loop holds after each nudge
-against the simulator's ground truth of that nudge's frame (the loop's own masks: the
-final completion and edge snap are applied to the last one only, so the "final" column
-is higher). Prints, nudge by nudge, the mean IoU over the trials (a trial that ended
-earlier keeps its last value), the mean IoU change each kind of nudge brought (by the
-reason the loop gives for it), and optionally plots the curves. This is how the default
-budget (``max_nudges``) was chosen: a budget of B scores the hypothesis after nudge B-1.
+against the simulator's ground truth of that nudge's frame (the loop's own masks; the
+final completion and edge snap make the run's output, scored on its own line, higher).
+Prints, nudge by nudge, the mean IoU over the trials (a trial that ended earlier keeps
+its last value), the mean IoU change each kind of nudge brought (by the reason the loop
+gives for it), and optionally plots the curves. This is how the default budget
+(``max_nudges``) was chosen: a budget of B scores the hypothesis after nudge B.
 
     python benchmarks/iou_by_nudge.py --objects ycb --seeds 0-29 \
-        [--set '{"max_nudges": 15}'] [--ycb-dir ../shared/data/ycb] [--plot out.png]
+        [--set '{"max_nudges": 15}'] [--flow dis|oracle] [--robot arm|quadrotor]
+        [--ycb-dir ../shared/data/ycb] [--plot out.png]
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import os
 from collections import defaultdict
 
 import numpy as np
 from _tuning import map_trials, parse_seeds
+from tune_nudgeseg import add_trial_arguments
 
 
 def _one(job: tuple) -> tuple:
     seed, args = job
     os.environ.setdefault("MUJOCO_GL", "egl")
-    from tune_nudgeseg import _config
+    from tune_nudgeseg import trial_spec
 
     from nudgeseg.eval.metrics import score_segmentation
-    from nudgeseg.eval.trial import TrialSpec, run_trial
+    from nudgeseg.eval.trial import run_trial
 
-    spec = TrialSpec(
-        objects=args.objects,
-        seed=seed,
-        ycb_dir=args.ycb_dir,
-        method=_config(json.loads(args.set)),
-    )
-    o = run_trial(spec)
+    o = run_trial(trial_spec(seed, args))
     r = o.result
     ious = [
         score_segmentation(h, o.oracle.labels(f.index)).iou
@@ -48,16 +43,8 @@ def _one(job: tuple) -> tuple:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--objects", default="ycb")
-    ap.add_argument("--seeds", default="0-29", help="tuning seeds (< 100), e.g. 0-29")
-    ap.add_argument(
-        "--set", default='{"max_nudges": 15}', help="JSON config overrides (default budget 15)"
-    )
-    ap.add_argument("--workers", type=int, default=2)
+    add_trial_arguments(ap, objects="ycb", budget='{"max_nudges": 15}')
     ap.add_argument("--plot", default=None, help="write the curves to this PNG")
-    ap.add_argument(
-        "--ycb-dir", default=os.path.join(os.path.dirname(__file__), "../../shared/data/ycb")
-    )
     args = ap.parse_args()
     rows = map_trials(_one, [(s, args) for s in parse_seeds(args.seeds)], args.workers)
     longest = max(len(r[3]) for r in rows)

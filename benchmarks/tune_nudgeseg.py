@@ -39,13 +39,13 @@ def _config(overrides: dict[str, Any]):  # noqa: ANN202
     return cfg
 
 
-def _one(job: tuple) -> tuple:
-    seed, args = job
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    from nudgeseg.eval.trial import TrialSpec, run_trial
+def trial_spec(seed: int, args: argparse.Namespace):  # noqa: ANN201
+    """The trial of ``seed`` with the command line's objects, robot, flow, image size and
+    config overrides (the arguments :func:`add_trial_arguments` adds)."""
+    from nudgeseg.eval.trial import TrialSpec
     from nudgeseg.sim.world import CameraConfig, WorldConfig
 
-    spec = TrialSpec(
+    return TrialSpec(
         objects=args.objects,
         seed=seed,
         robot=args.robot,
@@ -54,6 +54,29 @@ def _one(job: tuple) -> tuple:
         world=WorldConfig(camera=CameraConfig(width=args.width, height=args.height)),
         method=_config(json.loads(args.set)),
     )
+
+
+def add_trial_arguments(ap: argparse.ArgumentParser, *, objects: str, budget: str = "{}") -> None:
+    """The arguments :func:`trial_spec` reads, and the workers'."""
+    ap.add_argument("--objects", default=objects)
+    ap.add_argument("--seeds", default="0-4", help="e.g. 0-4 or 0,3,7 (tuning seeds: < 100)")
+    ap.add_argument("--set", default=budget, help="JSON config overrides")
+    ap.add_argument("--flow", default="dis")
+    ap.add_argument("--robot", default="arm")
+    ap.add_argument("--width", type=int, default=800)
+    ap.add_argument("--height", type=int, default=600)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument(
+        "--ycb-dir", default=os.path.join(os.path.dirname(__file__), "../../shared/data/ycb")
+    )
+
+
+def _one(job: tuple) -> tuple:
+    seed, args = job
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from nudgeseg.eval.trial import run_trial
+
+    spec = trial_spec(seed, args)
     t = time.perf_counter()
     name = os.path.basename(os.path.normpath(args.objects))
     out = os.path.join(args.pictures, f"{name}_{seed}") if args.pictures else None
@@ -79,18 +102,8 @@ def _one(job: tuple) -> tuple:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--objects", default="rocks")
-    ap.add_argument("--seeds", default="0-4", help="e.g. 0-4 or 0,3,7 (tuning seeds: < 100)")
-    ap.add_argument("--set", default="{}", help="JSON config overrides")
-    ap.add_argument("--flow", default="dis")
-    ap.add_argument("--robot", default="arm")
-    ap.add_argument("--width", type=int, default=800)
-    ap.add_argument("--height", type=int, default=600)
-    ap.add_argument("--workers", type=int, default=2)
+    add_trial_arguments(ap, objects="rocks")
     ap.add_argument("--pictures", default=None, help="write each trial's pictures under DIR")
-    ap.add_argument(
-        "--ycb-dir", default=os.path.join(os.path.dirname(__file__), "../../shared/data/ycb")
-    )
     args = ap.parse_args()
     seeds = parse_seeds(args.seeds)
     rows = map_trials(_one, [(s, args) for s in seeds], args.workers)
