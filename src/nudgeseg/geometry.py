@@ -72,6 +72,11 @@ class TablePlane:
     normal: tuple[float, float, float] = (0.0, 0.0, 1.0)
     offset: float = 0.0
 
+    def above(self, height_m: float) -> TablePlane:
+        """The parallel plane ``height_m`` metres above this one (along its normal)."""
+        norm = float(np.linalg.norm(np.asarray(self.normal, dtype=np.float64)))
+        return TablePlane(self.normal, self.offset + float(height_m) * norm)
+
 
 def project(
     points_world: ArrayLike, intrinsics: CameraIntrinsics, pose: ArrayLike

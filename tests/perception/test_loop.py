@@ -19,6 +19,7 @@ from nudgeseg.perception.pile import PileConfig
 from nudgeseg.perception.policy import PolicyConfig
 from nudgeseg.perception.segmenter import DBSCANSegmenter, MotionSegmenter
 from nudgeseg.perception.snap import segment_cores
+from nudgeseg.perception.support import SupportConfig
 from nudgeseg.perception.termination import TerminationConfig
 from nudgeseg.robot.interface import Frame, Robot
 
@@ -729,3 +730,13 @@ def test_the_belief_hook_sees_every_step_after_the_pile_was_found() -> None:
     )
     assert [i for i, _, _ in seen] == list(range(res.n_nudges))
     assert seen[-1][1], "a verified run ends with confirmed segments"
+
+
+def test_push_height_leaves_a_robot_without_the_keyword_pushing_from_the_table() -> None:
+    # FakeRobot.nudge takes no support_height_m (a robot written against the paper's
+    # interface): with the option on, the loop must never pass it, and runs as without.
+    on = dataclasses.replace(FAKE_CONFIG, support=SupportConfig(enabled=True))
+    res = run_nudgeseg(FakeRobot(n_blobs=3, seed=0), _flow(), config=on, seed=0)
+    ref = run_nudgeseg(FakeRobot(n_blobs=3, seed=0), _flow(), config=FAKE_CONFIG, seed=0)
+    assert all(s.support_m == 0.0 for s in res.steps)
+    assert np.array_equal(res.labels, ref.labels) and res.n_nudges == ref.n_nudges

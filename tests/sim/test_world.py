@@ -140,6 +140,28 @@ def test_nudge_moves_the_touched_object_and_not_the_table() -> None:
     assert diff.mean() < 1.0
 
 
+def test_a_push_from_a_support_pushes_that_much_higher() -> None:
+    """support_height_m lifts the start onto a higher plane and the tool pushes above
+    it: 10 cm up, a push across the rocks (lower than that) touches nothing, while the
+    same push from the table does."""
+    world = _world("rocks", 5)
+    robot = SimRobot(world, "arm", seed=1)
+    labels0 = robot.oracle.labels(robot.observe().index)
+    areas = np.bincount(labels0.ravel(), minlength=len(world.groups) + 1)
+    cols = [np.nonzero(labels0 == i)[1].min() if areas[i] else 10**6 for i in range(1, len(areas))]
+    target = int(np.argmin(cols)) + 1
+    point, direction = _push_target(robot, target)
+    before = world.object_poses().copy()
+    high = robot.nudge(point, direction, 0.01, support_height_m=0.10)
+    assert not high.contact and high.pushed_m == 0.0
+    assert high.start_world[2] == pytest.approx(0.112, abs=0.004)  # 12 mm above the plane
+    assert np.allclose(world.object_poses()[:, :3, 3], before[:, :3, 3], atol=1e-4)
+    low = robot.nudge(point, direction, 0.01)
+    assert low.contact and low.start_world[2] == pytest.approx(0.012, abs=0.004)
+    with pytest.raises(ValueError, match="support_height_m"):
+        robot.nudge(point, direction, 0.01, support_height_m=0.5)
+
+
 def test_glued_pair_moves_as_one_rigid_body() -> None:
     world = _world("grassmoss", 4)
     glued = [i for i, g in enumerate(world.groups, start=1) if g.glued]

@@ -22,6 +22,10 @@ nudges of a run, in the pixels of the latest frame, and hands it to the policy:
   push is longer by this factor.
 - A disruptive nudge (one that lost its flow over an object's worth of the pile, a
   topple) puts every segment near the lost area back in question.
+- ``heights``: how high above the table each pixel's surface is, triangulated from the
+  active step's camera move (:func:`~nudgeseg.perception.pile.height_map`) and carried
+  by every nudge's flow; the loop starts a push on top of a box when its target stands
+  on that box (``NudgeSegConfig.support``).
 """
 
 from __future__ import annotations
@@ -32,7 +36,13 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from nudgeseg.perception.masks import ForwardMap, SegmentEvent, iou_matrix, warp_mask
+from nudgeseg.perception.masks import (
+    ForwardMap,
+    SegmentEvent,
+    iou_matrix,
+    warp_mask,
+    warp_values,
+)
 from nudgeseg.perception.morphology import Box, bounding_box, near_segments, uncrop
 from nudgeseg.perception.termination import TerminationConfig, unexplained_regions
 
@@ -115,6 +125,9 @@ class PileBelief:
     retry_factor: float = 1.0  # push length factor for the next nudge
     # (H, W) where the active step saw something above the table; None: anywhere.
     raised: NDArray[np.bool_] | None = None
+    # (H, W) float32 height above the table of each pixel's surface, metres (NaN unknown);
+    # None: not measured.
+    heights: NDArray[np.float32] | None = None
 
     @classmethod
     def empty(
@@ -123,10 +136,11 @@ class PileBelief:
         config: BeliefConfig | None = None,
         *,
         raised: NDArray[np.bool_] | None = None,
+        heights: NDArray[np.float32] | None = None,
     ) -> PileBelief:
         """A belief before any nudge: nothing moved, nothing tried, nothing confirmed."""
         config = config if config is not None else BeliefConfig()
-        return cls(config, np.zeros(shape, bool), raised=raised)
+        return cls(config, np.zeros(shape, bool), raised=raised, heights=heights)
 
     # ------------------------------------------------------------------ queries
 
@@ -189,6 +203,7 @@ class PileBelief:
             dict(self.confirmations),
             self.retry_factor,
             None if self.raised is None else self.raised[box].copy(),
+            None if self.heights is None else self.heights[box].copy(),
         )
 
     def paste(self, part: PileBelief, box: Box) -> None:
@@ -197,6 +212,8 @@ class PileBelief:
         self.moved[box] = part.moved
         if self.raised is not None and part.raised is not None:
             self.raised[box] = part.raised
+        if self.heights is not None and part.heights is not None:
+            self.heights[box] = part.heights
         tried = []
         for t in part.tried:
             region = np.zeros_like(self.moved)
@@ -213,6 +230,8 @@ class PileBelief:
         self.moved = warp_mask(self.moved, flow, close_radius_px=close_radius_px)
         if self.raised is not None:
             self.raised = warp_mask(self.raised, flow, close_radius_px=close_radius_px)
+        if self.heights is not None:
+            self.heights = warp_values(self.heights, flow)
         for t in self.tried:
             t.region = warp_mask(t.region, flow, close_radius_px=close_radius_px)
         self.tried = [t for t in self.tried if t.region.any()]
@@ -303,10 +322,16 @@ class PileBelief:
         self.confirmations = out
 
     def record_attempt(
-        self, region: NDArray[np.bool_], direction: NDArray[np.float64], moved: NDArray[np.bool_]
+        self,
+        region: NDArray[np.bool_],
+        direction: NDArray[np.float64],
+        moved: NDArray[np.bool_],
+        *,
+        always: bool = False,
     ) -> None:
         """Note a push at ``region`` (after grid) if less than ``region_moved_fraction``
-        of it moved (``moved``: the nudge's clusters on the after grid)."""
+        of it moved (``moved``: the nudge's clusters on the after grid), or ``always``
+        (a part of a segment, which moves whenever its segment does)."""
         area = max(int(np.count_nonzero(region)), 1)
-        if np.count_nonzero(region & moved) < self.config.region_moved_fraction * area:
+        if always or np.count_nonzero(region & moved) < self.config.region_moved_fraction * area:
             self.tried.append(_Tried(region.copy(), np.asarray(direction, dtype=np.float64)))

@@ -45,6 +45,7 @@ caller.
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -81,12 +82,19 @@ from nudgeseg.perception.pile import (
     PileEstimate,
     PileNotFoundError,
     find_pile,
+    height_map,
     raised_mask,
     rho_in_view,
 )
 from nudgeseg.perception.policy import Policy, PolicyConfig, PolicyView, make_policy
 from nudgeseg.perception.segmenter import DBSCANSegmenter, MotionSegmenter
 from nudgeseg.perception.snap import EdgeSnapConfig, snap_to_edges
+from nudgeseg.perception.support import (
+    StackedPart,
+    SupportConfig,
+    stacked_parts,
+    support_height,
+)
 from nudgeseg.perception.termination import (
     ConvergenceWindow,
     TerminationConfig,
@@ -132,6 +140,10 @@ class NudgeSegConfig:
     completion_table_margin_px: int = 20
     # Addition, see snap.py: the final hypothesis's rims move onto the image's edges.
     edge_snap: EdgeSnapConfig = field(default_factory=EdgeSnapConfig)
+    # Not in the paper and off by default (see support.py): a push at an object that
+    # stands on another starts on the top of that support, heights triangulated from the
+    # active step's camera move; {"support.enabled": true} turns it on.
+    support: SupportConfig = field(default_factory=SupportConfig)
     # The smallest object, pixels (see nudgeseg.perception.checks.MIN_OBJECT_AREA_PX):
     # smaller clusters, segments and split-off parts go, smaller segments are not nudged.
     min_object_area_px: int = MIN_OBJECT_AREA_PX
@@ -483,6 +495,9 @@ class StepRecord:
     convergence: float  # 1 - meanIoU(H_{i-n}, H_i) after this step (nan before n steps)
     split: bool  # verification only: the verified segment split
     timings: StepTimings  # per-stage wall-clock seconds
+    # Height above the table of the surface the push started on, metres (0: the table;
+    # the push-height addition, support.py).
+    support_m: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -552,6 +567,19 @@ class _Perceived:
     pushed_m: float  # reported push length after first contact, metres
     timings: StepTimings
     lost_px: int  # pixels of the pile whose flow failed its round trip (rho > bound)
+    support_m: float = 0.0  # height of the surface the push started on (0: the table)
+
+
+def _takes_support(robot: Robot) -> bool:
+    """Whether ``robot.nudge`` takes the ``support_height_m`` keyword (a user's robot
+    written against the paper's interface may not)."""
+    try:
+        params = inspect.signature(robot.nudge).parameters
+    except (TypeError, ValueError):
+        return False
+    return "support_height_m" in params or any(
+        q.kind is inspect.Parameter.VAR_KEYWORD for q in params.values()
+    )
 
 
 class _Run:
@@ -569,6 +597,8 @@ class _Run:
     ) -> None:
         self.robot, self.flow, self.cfg, self.hooks = robot, flow, config, hooks
         self.policy, self.segmenter, self.rng = policy, segmenter, rng
+        # A robot whose nudge() takes no support_height_m always pushes from the table.
+        self.can_lift = config.support.enabled and _takes_support(robot)
         self.steps: list[StepRecord] = []
         self.hypotheses: list[NDArray[np.uint16]] = []
         self.frames: list[Frame] = []
@@ -590,6 +620,8 @@ class _Run:
         # its unexplored regions as of the step count they were computed at.
         self.belief: PileBelief | None = None
         self._unexplored_at: tuple[int, list[NDArray[np.bool_]]] = (-1, [])
+        # The stacked parts among them (support.py), with the pushes that test them.
+        self._stacked: list[StackedPart] = []
 
     @property
     def budget_left(self) -> int:
@@ -636,6 +668,16 @@ class _Run:
         """Make ``nudge``, perceive what it did, commit the new hypothesis."""
         assert self.before is not None
         before = self.before
+        for part in self._stacked if nudge.region is not None else ():
+            if part.mask is nudge.region:
+                # A part stacked on a segment is pushed from the top it lies on.
+                nudge = dataclasses.replace(
+                    nudge,
+                    point=part.point_px,
+                    direction=part.direction_px,
+                    reason=f"{nudge.reason}_stacked",
+                )
+                break
         p = self._perceive(before, nudge)
         record = self._commit(before, nudge, p, split=split_of(p) if split_of else False)
         self.labels, self.before, self.last = p.refinement.labels, p.after, p
@@ -648,7 +690,13 @@ class _Run:
         step's crop (:meth:`_box`); the new hypothesis comes back in the whole frame."""
         cfg = self.cfg
         t0 = time.perf_counter()
-        report = self.robot.nudge(nudge.point, nudge.direction, nudge.distance_m)
+        support = self._support(nudge)
+        if support > 0.0:
+            report = self.robot.nudge(
+                nudge.point, nudge.direction, nudge.distance_m, support_height_m=support
+            )
+        else:
+            report = self.robot.nudge(nudge.point, nudge.direction, nudge.distance_m)
         after = report.frame
         t1 = time.perf_counter()
         box = self._box()
@@ -710,7 +758,24 @@ class _Run:
             float(report.pushed_m),
             timings,
             lost,
+            support,
         )
+
+    def _support(self, nudge: _Nudge) -> float:
+        """The height of the surface ``nudge`` should start on (support.py); 0 for the
+        table, and always without heights or for the first nudge (no target)."""
+        belief = self.belief
+        if not self.can_lift or belief is None or belief.heights is None:
+            return 0.0
+        if nudge.label > 0:
+            target = self.labels == nudge.label
+        elif nudge.region is not None:
+            target = nudge.region
+        else:
+            return 0.0
+        if not target.any():
+            return 0.0
+        return support_height(belief.heights, nudge.point, target, config=self.cfg.support)
 
     def _box(self) -> Box | None:
         """The crop a step works on: where a nudge can have moved something, the pile
@@ -806,8 +871,13 @@ class _Run:
         belief = self.belief.crop(box)
         belief.carry(flow, close_radius_px=close)
         if nudge.region is not None:
+            # A stacked part (support.py) lies inside a segment: it moves whenever that
+            # segment does, so any push at it is an attempt.
+            inside = self.can_lift and bool(
+                np.count_nonzero(self.labels[nudge.region]) * 2 > nudge.region.sum()
+            )
             region = warp_mask(nudge.region[box], flow, close_radius_px=close)
-            belief.record_attempt(region, nudge.direction, clusters > 0)
+            belief.record_attempt(region, nudge.direction, clusters > 0, always=inside)
         belief.observe(
             clusters,
             refinement.events,
@@ -835,6 +905,21 @@ class _Run:
             return []
         if self._unexplored_at[0] != len(self.steps):
             regions = self.belief.unexplored(self.pile, self.labels, config=self.cfg.termination)
+            sc = self.cfg.support
+            if self.can_lift and self.belief.heights is not None and sc.max_attempts > 0:
+                pv, pu = np.nonzero(self.pile)
+                self._stacked = [
+                    part
+                    for part in stacked_parts(
+                        self.labels,
+                        self.belief.heights,
+                        min_area_px=self.cfg.min_object_area_px,
+                        towards=np.array([pu.mean(), pv.mean()]) if pu.size else None,
+                        config=sc,
+                    )
+                    if self.belief.attempts(part.mask) < sc.max_attempts
+                ]
+                regions += [part.mask for part in self._stacked]
             self._unexplored_at = (len(self.steps), regions)
         return self._unexplored_at[1]
 
@@ -859,6 +944,7 @@ class _Run:
             convergence=float(convergence),
             split=split,
             timings=p.timings + nudge.timings,
+            support_m=p.support_m,
         )
         self.steps.append(record)
         self.hypotheses.append(labels)
@@ -913,7 +999,19 @@ class _Run:
                 * rho_scale(self.flow),
                 homography_config=cfg.cluster,
             )
-        self.belief = PileBelief.empty(pile.hull.shape, cfg.belief, raised=raised)
+        heights = None
+        if self.can_lift:
+            bound = (cfg.max_flow_uncertainty or 2.0) * rho_scale(self.flow)
+            heights = height_map(
+                active_flow.flow,
+                active_flow.uncertainty <= bound,
+                frame1.intrinsics,
+                frame1.pose,
+                frame0.pose,
+                frame1.table,
+                box=bounding_box(pile.hull, margin_px=cfg.roi_margin_px or 64),
+            )
+        self.belief = PileBelief.empty(pile.hull.shape, cfg.belief, raised=raised, heights=heights)
         large = cfg.single_large_nudge
         nudge = _Nudge(
             "active",

@@ -102,6 +102,7 @@ __all__ = [
     "forward_map",
     "warp_labels",
     "warp_mask",
+    "warp_values",
     "warp_flow",
     "overlap_matrix",
     "refine",
@@ -413,6 +414,45 @@ def warp_mask(
     if close_radius_px > 0 and area is not None:
         _close_label(out[area], 1, disk(close_radius_px))
     return out > 0
+
+
+def warp_values(
+    values: NDArray[np.floating],
+    flow: NDArray[np.floating] | ForwardMap,
+    *,
+    fill_radius_px: int = 1,
+) -> NDArray[np.float32]:
+    """Carry a per-pixel quantity (a height map) from frame ``i`` to frame ``j``.
+
+    The forward splatting of :func:`warp_labels` (collisions go to the larger motion),
+    for the finite values of ``values``; pixels no finite value reached are NaN, except
+    that each NaN pixel within ``fill_radius_px`` of reached pixels takes the largest of
+    them (the one-pixel holes a stretching flow leaves, like the labels' closing).
+
+    Parameters
+    ----------
+    values : (H, W) float, NaN where unknown.
+    flow : (H, W, 2) flow ``i -> j``, pixels, or its :class:`ForwardMap`.
+    fill_radius_px : hole-filling radius, pixels; 0 disables it.
+
+    Returns
+    -------
+    (H, W) float32 in frame ``j``.
+    """
+    vals = np.asarray(values, dtype=np.float32)
+    if vals.ndim != 2:
+        raise ValueError(f"values must be an (H, W) array, got shape {vals.shape}")
+    known = np.isfinite(vals)
+    fmap = _as_map(flow, known)
+    tgt, src = _splat_sources(fmap, known)
+    out = np.full(vals.shape, np.nan, np.float32)
+    out.ravel()[tgt] = vals.ravel()[src]
+    if fill_radius_px > 0 and tgt.size:
+        low = np.float32(np.nanmin(out)) - np.float32(1.0)
+        grown = cv2.dilate(np.where(np.isfinite(out), out, low), disk(fill_radius_px))
+        hole = ~np.isfinite(out) & (grown > low)
+        out[hole] = grown[hole]
+    return out
 
 
 def warp_flow(

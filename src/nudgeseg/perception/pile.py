@@ -16,9 +16,10 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from nudgeseg.geometry import CameraIntrinsics, TablePlane, pixel_rays
 from nudgeseg.perception.checks import check_flow, check_map
 from nudgeseg.perception.cluster import ClusterConfig, compensate_camera_motion
-from nudgeseg.perception.morphology import disk, open_mask
+from nudgeseg.perception.morphology import Box, disk, open_mask
 
 __all__ = [
     "PileConfig",
@@ -28,6 +29,7 @@ __all__ = [
     "rho_in_view",
     "rho_threshold",
     "raised_mask",
+    "height_map",
 ]
 
 #: sigma of a normal distribution per unit of its median absolute deviation.
@@ -397,3 +399,79 @@ def raised_mask(
     if close_radius_px > 0:
         out = np.asarray(cv2.morphologyEx(out, cv2.MORPH_CLOSE, disk(close_radius_px)))
     return open_mask(out, open_radius_px) > 0
+
+
+def height_map(
+    flow: NDArray[np.float32],
+    trusted: NDArray[np.bool_],
+    intrinsics: CameraIntrinsics,
+    pose_ref: NDArray[np.float64],
+    pose_other: NDArray[np.float64],
+    table: TablePlane | None = None,
+    *,
+    box: Box | None = None,
+    min_baseline_m: float = 1e-3,
+) -> NDArray[np.float32]:
+    """Height above the table of what each pixel sees, from the camera move (an addition).
+
+    The active step moves the camera by a known translation, so its flow is a stereo
+    pair: the ray through a reference pixel ``x`` (pose ``pose_ref``) and the ray through
+    ``x + flow(x)`` in the other view (``pose_other``) meet, up to the flow's error, at
+    the surface point ``x`` sees. Each pair of rays is triangulated by their closest
+    points (midpoint method) and the point's height is its distance above ``table``.
+    With the 9.4 cm move of YCB at 0.75 m a pixel of flow error is about 1 cm of height;
+    the loop uses medians over windows. Not in the paper, which pushes at one height:
+    this is what lets a push start on top of a box and move what stands on it
+    (``NudgeSegConfig.support``).
+
+    Parameters
+    ----------
+    flow : (H, W, 2) float32 flow reference -> other view, (dx, dy) pixels.
+    trusted : (H, W) bool, pixels whose flow is trusted (e.g. rho below a bound).
+    intrinsics : the camera's intrinsics (both views).
+    pose_ref, pose_other : (4, 4) camera-to-world poses of the two views.
+    table : the table plane in world coordinates (None: ``TablePlane()``, z = 0).
+    box : optional window of the reference image; only its pixels are triangulated.
+    min_baseline_m : below this camera translation there is no parallax to use: all NaN.
+
+    Returns
+    -------
+    (H, W) float32 metres above the table, NaN where the flow is not trusted, outside
+    ``box``, or where the rays are (nearly) parallel or meet behind a camera.
+    """
+    flow = check_flow("flow", flow)
+    h, w = flow.shape[:2]
+    if trusted.shape != (h, w):
+        raise ValueError(f"trusted has shape {trusted.shape}, the flow {(h, w)}")
+    pose_ref = np.asarray(pose_ref, dtype=np.float64)
+    pose_other = np.asarray(pose_other, dtype=np.float64)
+    out = np.full((h, w), np.nan, np.float32)
+    if np.linalg.norm(pose_ref[:3, 3] - pose_other[:3, 3]) < min_baseline_m:
+        return out
+    box = box if box is not None else (slice(0, h), slice(0, w))
+    sel = np.zeros((h, w), bool)
+    sel[box] = trusted[box]
+    vs, us = np.nonzero(sel)
+    if vs.size == 0:
+        return out
+    x_ref = np.column_stack([us, vs]).astype(np.float64)
+    x_other = x_ref + flow[vs, us].astype(np.float64)
+    o1, d1 = pixel_rays(x_ref, intrinsics, pose_ref)
+    o0, d0 = pixel_rays(x_other, intrinsics, pose_other)
+    w0 = o1 - o0
+    b = np.einsum("ij,ij->i", d1, d0)
+    dd = d1 @ w0
+    ee = d0 @ w0
+    denom = 1.0 - b * b
+    ok = denom > 1e-12
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = (b * ee - dd) / denom  # along the reference ray
+        t = (ee - b * dd) / denom  # along the other ray
+    ok &= (s > 0) & (t > 0)
+    mid = 0.5 * ((o1 + s[:, None] * d1) + (o0 + t[:, None] * d0))
+    table = table if table is not None else TablePlane()
+    n = np.asarray(table.normal, dtype=np.float64)
+    n = n / np.linalg.norm(n)
+    height = mid @ n - table.offset / float(np.linalg.norm(table.normal))
+    out[vs[ok], us[ok]] = height[ok].astype(np.float32)
+    return out

@@ -90,11 +90,21 @@ class Robot(Protocol):
         point_px: NDArray[np.float64],
         direction_px: NDArray[np.float64],
         distance_m: float,
+        *,
+        support_height_m: float = 0.0,
     ) -> NudgeReport:
         """Push the tool from image point ``point_px`` (u, v) along the image direction
         ``direction_px``, ``distance_m`` metres on the table beyond the first contact (a
         robot without contact sensing pushes ``distance_m`` from the start), retract,
-        leave the view, and take a frame from the viewing pose."""
+        leave the view, and take a frame from the viewing pose.
+
+        ``support_height_m`` (an addition beyond the paper) is the height above the
+        table of the surface the push starts on: the image point and direction are
+        lifted onto the plane that high (the top of a box, instead of the table), and
+        the tool pushes at its usual height above it, so that it moves what stands on
+        the box rather than the box. The loop asks for it only when its target stands
+        on something (``NudgeSegConfig.support``), and never of a robot whose ``nudge``
+        does not take the keyword: such a robot always pushes from the table."""
         ...
 
 

@@ -303,10 +303,15 @@ class LiveRobot:
         return self._take(expect_motion=True, pose=self._pose @ step)
 
     def _push_on_table(
-        self, point: NDArray[np.float64], direction: NDArray[np.float64], distance_m: float
+        self,
+        point: NDArray[np.float64],
+        direction: NDArray[np.float64],
+        distance_m: float,
+        support_height_m: float = 0.0,
     ) -> tuple[NDArray[np.float64], NDArray[np.float64], float]:
-        """Start and end of the push on the table (world, m) and its length in pixels."""
-        k, table = self.setup.intrinsics, self.setup.table
+        """Start and end of the push on the table, or on the plane ``support_height_m``
+        above it (world, m), and its length in pixels."""
+        k, table = self.setup.intrinsics, self.setup.table.above(support_height_m)
         unit = direction / max(float(np.linalg.norm(direction)), 1e-12)
         try:
             a, b = pixel_to_table(np.stack([point, point + 10.0 * unit]), k, self._pose, table)
@@ -322,16 +327,27 @@ class LiveRobot:
         point_px: NDArray[np.float64],
         direction_px: NDArray[np.float64],
         distance_m: float,
+        *,
+        support_height_m: float = 0.0,
     ) -> NudgeReport:
-        """Ask for a push from ``point_px`` along ``direction_px`` by ``distance_m``, wait
+        """Ask for a push from ``point_px`` along ``direction_px`` by ``distance_m`` (from
+        the surface ``support_height_m`` above the table, where that is not 0), wait
         until the hand has left and the scene is still, and report the push as asked."""
         p = np.asarray(point_px, dtype=np.float64).reshape(2)
         d = np.asarray(direction_px, dtype=np.float64).reshape(2)
-        start, end, length_px = self._push_on_table(p, d, float(distance_m))
+        start, end, length_px = self._push_on_table(
+            p, d, float(distance_m), float(support_height_m)
+        )
         unit = d / max(float(np.linalg.norm(d)), 1e-12)
         mm = 1000.0 * float(distance_m)
+        on = (
+            f" on the surface {1000.0 * support_height_m:.0f} mm above the table (push what "
+            "stands on it, not the surface)"
+            if support_height_m
+            else ""
+        )
         text = (
-            f"push from pixel ({p[0]:.0f}, {p[1]:.0f}) towards image direction "
+            f"push from pixel ({p[0]:.0f}, {p[1]:.0f}){on} towards image direction "
             f"({unit[0]:+.2f}, {unit[1]:+.2f}) by {mm:.0f} mm, then take the hand out of view"
         )
         picture = viz.overlay(

@@ -12,7 +12,8 @@ plays the folder back later. Format ``nudgeseg-recording``, version 1::
                       (3,) and "rotation" (3x3), camera frame}]}
     nudges.jsonl     one JSON object per nudge: "step", "before", "after" (frame
                       indices), "point_px", "direction_px", "distance_m", "contact",
-                      "start_world", "end_world", "tracking_error_m", "pushed_m"
+                      "start_world", "end_world", "tracking_error_m", "pushed_m", and
+                      "support_height_m" for a push asked to start on top of a box
     frames/000000.png  grey uint8 frame, named by its index (6 digits)
     labels/000000.png  uint16 ground-truth labels of that frame, where known
 
@@ -217,15 +218,24 @@ class RecordingRobot:
         point_px: NDArray[np.float64],
         direction_px: NDArray[np.float64],
         distance_m: float,
+        *,
+        support_height_m: float = 0.0,
     ) -> NudgeReport:
         """The wrapped robot's nudge, recorded with the nudge asked for and its report."""
         before = -1 if self._last is None else self._last.index
-        report = self.robot.nudge(point_px, direction_px, distance_m)
+        if support_height_m:
+            report = self.robot.nudge(
+                point_px, direction_px, distance_m, support_height_m=support_height_m
+            )
+        else:
+            report = self.robot.nudge(point_px, direction_px, distance_m)
         asked = {
             "point_px": np.asarray(point_px, dtype=np.float64).reshape(2),
             "direction_px": np.asarray(direction_px, dtype=np.float64).reshape(2),
             "distance_m": float(distance_m),
         }
+        if support_height_m:
+            asked["support_height_m"] = float(support_height_m)
         self._nudge_lines.append(_nudge_json(len(self._nudge_lines), before, report, asked))
         io.atomic_write_bytes(
             self.out / "nudges.jsonl", ("\n".join(self._nudge_lines) + "\n").encode()

@@ -130,8 +130,11 @@ class ReplayRobot:
         point_px: NDArray[np.float64],
         direction_px: NDArray[np.float64],
         distance_m: float,
+        *,
+        support_height_m: float = 0.0,
     ) -> NudgeReport:
-        """The next recorded nudge's report; the nudge asked for is logged in :attr:`log`."""
+        """The next recorded nudge's report; the nudge asked for is logged in :attr:`log`
+        (a recording cannot push anew, so ``support_height_m`` changes nothing)."""
         f = self._take("nudge")
         n = self._nudges.get(f.frame.index)
         if n is None:

@@ -175,22 +175,38 @@ class SimRobot:
         point_px: NDArray[np.float64],
         direction_px: NDArray[np.float64],
         distance_m: float,
+        *,
+        support_height_m: float = 0.0,
     ) -> NudgeReport:
         """Nudge at an image point along an image direction, then take a frame.
 
         The image point and direction are mapped onto the table plane with the pose the
-        robot believes it has (planar-table assumption).
+        robot believes it has (planar-table assumption); with ``support_height_m`` onto
+        the plane that high above the table instead (the top of a box the push starts
+        on), and the tool pushes its usual height above that plane.
         """
         frame = self._last_frame if self._last_frame is not None else self.observe()
         p = np.asarray(point_px, dtype=np.float64).reshape(-1)
         if p.shape != (2,) or not np.all(np.isfinite(p)):
             raise ValueError(f"nudge point_px must be a finite (u, v), got {p.tolist()}")
-        start = pixel_to_table(p, frame.intrinsics, frame.pose, frame.table)[0]
-        direction = image_direction_to_table(
-            p, direction_px, frame.intrinsics, frame.pose, frame.table
-        )
+        tool = self.body.tool
+        support = float(support_height_m)
+        top = tool.approach_height_m - tool.push_height_m - 0.01
+        if not (np.isfinite(support) and 0.0 <= support <= top):
+            raise ValueError(
+                f"nudge support_height_m must be in [0, {top:.3f}] metres, got {support_height_m}"
+            )
+        plane = frame.table if support == 0.0 else frame.table.above(support)
+        start = pixel_to_table(p, frame.intrinsics, frame.pose, plane)[0]
+        direction = image_direction_to_table(p, direction_px, frame.intrinsics, frame.pose, plane)
         push = nudge(
-            self.world, start[:2], direction[:2], distance_m, config=self.body.tool, rng=self._rng
+            self.world,
+            start[:2],
+            direction[:2],
+            distance_m,
+            config=tool,
+            rng=self._rng,
+            push_height_m=None if support == 0.0 else tool.push_height_m + support,
         )
         self.world.settle(max_s=self.body.settle_max_s)
         try:

@@ -197,13 +197,16 @@ def nudge(
     *,
     config: ToolConfig,
     rng: np.random.Generator,
+    push_height_m: float | None = None,
 ) -> PushResult:
     """Push from table point ``start_xy`` along unit ``direction_xy``: advance until the
     probe touches an object (at most ``max_approach_m``), then ``distance_m`` further.
 
-    If the probe cannot reach the push height at the start (it lands on an object,
-    because an image point lifted to the table lies behind what it sees), it lifts and
-    retreats against the push direction by ``backoff_m``, up to ``max_descents`` times.
+    The tip pushes ``push_height_m`` above the table (``config.push_height_m`` if None;
+    higher to push what stands on top of a box from the box's top). If the probe cannot
+    reach the push height at the start (it lands on an object, because an image point
+    lifted to the table lies behind what it sees), it lifts and retreats against the
+    push direction by ``backoff_m``, up to ``max_descents`` times.
     """
     if not (np.isfinite(distance_m) and 0 < distance_m <= 0.3):
         raise ValueError(f"nudge distance_m must be in (0, 0.3] metres, got {distance_m}")
@@ -212,15 +215,20 @@ def nudge(
         raise ValueError(f"nudge direction must be a finite non-zero vector, got {d.tolist()}")
     d = np.append(d / np.linalg.norm(d), 0.0)
     cfg, dt = config, world.config.timestep_s
+    height = cfg.push_height_m if push_height_m is None else float(push_height_m)
+    if not (np.isfinite(height) and 0 < height < cfg.approach_height_m):
+        raise ValueError(
+            f"nudge push_height_m must be in (0, {cfg.approach_height_m}) metres, got {height}"
+        )
     servo = PIDServo(world, cfg, rng)
     t0 = world.time
-    start = np.array([start_xy[0], start_xy[1], cfg.push_height_m])
+    start = np.array([start_xy[0], start_xy[1], height])
     for _ in range(cfg.max_descents):
-        above = start + np.array([0.0, 0.0, cfg.approach_height_m - cfg.push_height_m])
+        above = start + np.array([0.0, 0.0, cfg.approach_height_m - height])
         world.place_tool(above)
         servo.reset()
         servo.track(_line(above, start, cfg.speed_m_s, dt))
-        if abs(world.tool_tip()[2] - cfg.push_height_m) < 0.004:
+        if abs(world.tool_tip()[2] - height) < 0.004:
             break
         start = start - cfg.backoff_m * d
     rms, touched, pushed = servo.push(start, d, distance_m)
