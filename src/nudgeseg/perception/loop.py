@@ -496,7 +496,7 @@ class StepRecord:
     split: bool  # verification only: the verified segment split
     timings: StepTimings  # per-stage wall-clock seconds
     # Height above the table of the surface the push started on, metres (0: the table;
-    # the push-height addition, support.py).
+    # only with the support option, support.py).
     support_m: float = 0.0
 
 
