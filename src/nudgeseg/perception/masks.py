@@ -804,24 +804,31 @@ def _join_moved_with(
     motions = [_piece_motion(m, flow, flow_valid) for m in own]
     main = int(np.argmax([np.count_nonzero(m) for m in own]))
     n, comp, stats, _ = cv2.connectedComponentsWithStats(rest.astype(np.uint8), connectivity=8)
-    for i in range(1, n):
+    if n <= 1:
+        return
+    # The motions are fitted before any part moves, so the parts are independent: the
+    # many that hold too few flow samples to tell (most are slivers) go to the largest
+    # mask in one pass over the label image, the others one by one on their own box.
+    samples = comp if flow_valid is None else comp[flow_valid]
+    counts = np.bincount(samples.ravel(), minlength=n)
+    few = counts < cfg.min_motion_samples
+    few[0] = False
+    if few.any():
+        joined = few[comp]
+        own[main] |= joined
+        rest &= ~joined
+    for i in np.flatnonzero(~few[1:]) + 1:
         x, y, bw, bh = (int(v) for v in stats[i, :4])
         box = (slice(y, y + bh), slice(x, x + bw))
         part_box = comp[box] == i
         sel = part_box if flow_valid is None else part_box & flow_valid[box]
         vs, us = np.nonzero(sel)
-        part = np.zeros_like(rest)
-        part[box] = part_box
-        if vs.size < cfg.min_motion_samples:
-            own[main][part] = True
-            rest &= ~part
-            continue
         pts = np.column_stack([us + x, vs + y]).astype(np.float64)
         f = flow[box][vs, us].astype(np.float64)
         best = _moved_with(motions, pts, f, cfg)
         if best >= 0:
-            own[best][part] = True
-            rest &= ~part
+            own[best][box] |= part_box
+            rest[box] &= ~part_box
 
 
 def _moved_with(
