@@ -150,7 +150,7 @@ def test_rocks_are_not_ellipsoids_but_the_zero_roughness_control_is(seed: int) -
     assert ellipsoid_fit_residual(v) > 0.03
     assert ConvexHull(v).volume / volume(v, f) > 1.02  # concave dents, not a convex blob
     ellipsoid, _ = weld_by_position(P.rock_mesh(seed, roughness=0.0, cuts=0))
-    assert ellipsoid_fit_residual(ellipsoid) < 1e-6
+    assert ellipsoid_fit_residual(ellipsoid) < 1e-5  # the positions are rounded to 0.06 um
 
 
 def test_rock_aspect_is_respected_without_noise() -> None:
@@ -174,12 +174,13 @@ def test_clumps_are_flat_bottomed_lumpy_mounds() -> None:
 def test_size_is_the_largest_extent_and_volume_centroid_is_origin(name: str, size_m: float) -> None:
     for seed in range(3):
         mesh = MESHES[name](seed, size_m=size_m)
-        assert np.ptp(mesh.vertices, axis=0).max() == pytest.approx(size_m, rel=1e-9)
+        # Exact but for the rounding of the positions to P._VERTEX_QUANTUM_M.
+        assert np.ptp(mesh.vertices, axis=0).max() == pytest.approx(size_m, abs=2.5e-7)
         v, f = weld_by_position(mesh)
         t = v[f]
         w = np.einsum("ij,ij->i", t[:, 0], np.cross(t[:, 1], t[:, 2]))
         centroid = (w[:, None] * t.sum(axis=1)).sum(axis=0) / (4 * w.sum())
-        np.testing.assert_allclose(centroid, 0.0, atol=1e-12)
+        np.testing.assert_allclose(centroid, 0.0, atol=1e-7)
 
 
 @pytest.mark.parametrize("name", list(MESHES))
@@ -276,7 +277,7 @@ def test_mesh_compiles_in_mujoco_with_mass_from_volume_and_centroid_at_origin(na
     mass = model.body_mass[model.body("obj").id]
     assert mass > 0
     assert mass == pytest.approx(1000.0 * P.signed_volume(mesh.vertices, mesh.faces), rel=1e-6)
-    np.testing.assert_allclose(model.mesh_pos[0], 0.0, atol=1e-9)  # MuJoCo's own centroid
+    np.testing.assert_allclose(model.mesh_pos[0], 0.0, atol=1e-7)  # MuJoCo's own centroid
     assert model.nmeshvert == len(mesh.vertices)
     assert model.nmeshtexcoord == len(mesh.vertices)
 
@@ -339,3 +340,41 @@ def test_moss_textures_look_alike_and_stones_vary() -> None:
     assert moss_pairs.max() < cross.min()
     assert np.all(moss[:, 1] > moss[:, 0]) and np.all(moss[:, 1] > moss[:, 2])  # green
     assert stone.std(axis=0).mean() > 2.0 * moss.std(axis=0).mean()
+
+
+_MESH_DIGEST = """
+import hashlib
+from nudgeseg.sim import procedural as P
+h = hashlib.sha256()
+for seed in range(12):
+    for make in (P.rock_mesh, P.clump_mesh):
+        m = make(seed)
+        h.update(m.vertices.tobytes() + m.texcoords.tobytes())
+print(h.hexdigest())
+"""
+
+
+def _mesh_digest(env: dict[str, str]) -> str:
+    import subprocess
+    import sys
+
+    out = subprocess.run(
+        [sys.executable, "-c", _MESH_DIGEST], env=env, capture_output=True, text=True, check=True
+    )
+    return out.stdout.strip()
+
+
+def test_meshes_are_the_same_whichever_simd_kernels_numpy_uses() -> None:
+    # numpy's cos / exp / sum kernels differ in their last bits between AVX-512 and AVX2;
+    # the rounded vertex positions must not (else a seed's rocks pile differs by machine).
+    import os
+
+    from numpy._core._multiarray_umath import __cpu_features__
+
+    if not __cpu_features__.get("X86_V4", False):
+        pytest.skip("needs a CPU with AVX-512 (X86_V4) to compare against AVX2 kernels")
+    env = dict(os.environ)
+    env.pop("NPY_DISABLE_CPU_FEATURES", None)
+    native = _mesh_digest(env)
+    env["NPY_DISABLE_CPU_FEATURES"] = "X86_V4 AVX512_ICL AVX512_SPR"
+    assert _mesh_digest(env) == native

@@ -52,7 +52,7 @@ F64 = NDArray[np.float64]
 class MeshData:
     """A closed, outward-oriented triangle mesh with one texture coordinate per vertex."""
 
-    vertices: F64  # (N, 3) float64, metres; the volume centroid is at the origin
+    vertices: F64  # (N, 3) float64, metres; the volume centroid is at the origin (to 0.1 um)
     faces: NDArray[np.int32]  # (F, 3) int32, counter-clockwise seen from outside
     texcoords: F32  # (N, 2) float32 in [0, 1], (u, v) per vertex
 
@@ -324,10 +324,23 @@ def _smoothed_face_normals(points: F64, faces: NDArray[np.int64], *, rings: int 
     return n
 
 
+# Vertex positions are rounded to multiples of this, metres (2**-24 m, about 0.06 um).
+# numpy picks its cos, exp and sum kernels by the CPU it runs on (AVX-512 or AVX2), and
+# their last bits differ; MuJoCo's physics turns a difference of 1e-17 m in one vertex
+# into a different pile after a few pushes, so without the rounding the rocks and
+# grassmoss scenes of one seed were not the same on every machine (measured: rock_mesh(3)
+# changed under NPY_DISABLE_CPU_FEATURES=X86_V4, and so did every Rocks and GrassMoss
+# trial of an evaluation). A last-bit difference now changes a rounded coordinate with a
+# chance of about 1e-10.
+_VERTEX_QUANTUM_M = 2.0**-24
+
+
 def _finish(points: F64, faces: NDArray[np.int64], size_m: float, span_m: float | None) -> MeshData:
-    """Scale to ``size_m`` extent, centre the volume centroid, unweld and texture."""
+    """Scale to ``size_m`` extent, centre the volume centroid, round the positions to the
+    same values on every CPU (``_VERTEX_QUANTUM_M``), unweld and texture."""
     points = points * (size_m / float(np.ptp(points, axis=0).max()))
     points = points - volume_centroid(points, faces)
+    points = np.round(points / _VERTEX_QUANTUM_M) * _VERTEX_QUANTUM_M
     unwelded = points[faces.reshape(-1)]
     texcoords = box_texcoords(
         unwelded, span_m=span_m, chart_normals=_smoothed_face_normals(points, faces)
@@ -375,7 +388,7 @@ def rock_mesh(
     seed : int, numpy.random.Generator or None
         Source of randomness; the same int gives the same mesh.
     size_m : float
-        Largest axis-aligned bounding-box extent, metres (exact). The paper's rocks are
+        Largest axis-aligned bounding-box extent, metres (exact to 0.1 um). The paper's rocks are
         about 0.03 to 0.07 m across.
     subdivisions : int
         Icosphere subdivision level in [0, 6]; ``20 * 4**subdivisions`` faces.
@@ -433,7 +446,7 @@ def clump_mesh(
     seed : int, numpy.random.Generator or None
         Source of randomness; the same int gives the same mesh.
     size_m : float
-        Largest axis-aligned bounding-box extent, metres (exact); a horizontal one unless
+        Largest axis-aligned bounding-box extent, metres (exact to 0.1 um); a horizontal one unless
         ``flatness`` is large.
     subdivisions : int
         Icosphere subdivision level in [0, 6].
