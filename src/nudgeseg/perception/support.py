@@ -38,7 +38,8 @@ class SupportConfig:
 
     # Off by default: every push starts on the table, as in the paper. On, YCB tuning
     # seeds 0-29 gave IoU 0.678 / DR75 63.7 % in 10.9 nudges against 0.674 / 64.3 % in
-    # 11.1 (16 of 326 pushes started on a support; see the module docstring).
+    # 11.1 (16 of 326 pushes started on a support; see the module docstring); seeds
+    # 0-99, paired: +0.009 +- 0.012 IoU, +1.5 +- 1.9 points DR75. Not a clear gain.
     enabled: bool = False
     # A start point whose surface is lower than this is on the table, metres.
     min_support_m: float = 0.02
