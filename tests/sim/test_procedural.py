@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 from collections.abc import Callable
 
 import cv2
@@ -355,9 +358,6 @@ print(h.hexdigest())
 
 
 def _mesh_digest(env: dict[str, str]) -> str:
-    import subprocess
-    import sys
-
     out = subprocess.run(
         [sys.executable, "-c", _MESH_DIGEST], env=env, capture_output=True, text=True, check=True
     )
@@ -367,8 +367,6 @@ def _mesh_digest(env: dict[str, str]) -> str:
 def test_meshes_are_the_same_whichever_simd_kernels_numpy_uses() -> None:
     # numpy's cos / exp / sum kernels differ in their last bits between AVX-512 and AVX2;
     # the rounded vertex positions must not (else a seed's rocks pile differs by machine).
-    import os
-
     from numpy._core._multiarray_umath import __cpu_features__
 
     if not __cpu_features__.get("X86_V4", False):
