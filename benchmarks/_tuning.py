@@ -6,6 +6,9 @@ path); not part of the package.
 
 from __future__ import annotations
 
+import nudgeseg  # noqa: F401  (before numpy: pins OpenBLAS's kernels, nudgeseg/__init__.py)
+
+# isort: split
 import argparse
 import multiprocessing as mp
 import os

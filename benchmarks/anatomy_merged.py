@@ -19,6 +19,9 @@ Ground truth is read here, in the evaluation layer, only to explain the failures
 
 from __future__ import annotations
 
+import nudgeseg  # noqa: F401  (before numpy: pins OpenBLAS's kernels, nudgeseg/__init__.py)
+
+# isort: split
 import os
 from typing import Any
 

@@ -13,6 +13,9 @@ trials. A negative change means the addition helps.
 
 from __future__ import annotations
 
+import nudgeseg  # noqa: F401  (before numpy: pins OpenBLAS's kernels, nudgeseg/__init__.py)
+
+# isort: split
 import argparse
 import json
 import subprocess

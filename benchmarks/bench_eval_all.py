@@ -16,6 +16,9 @@ the remainder (the script says so); use a fresh folder to time the whole.
 
 from __future__ import annotations
 
+import nudgeseg  # noqa: F401  (before numpy: pins OpenBLAS's kernels, nudgeseg/__init__.py)
+
+# isort: split
 import argparse
 import collections
 import os

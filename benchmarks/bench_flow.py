@@ -23,6 +23,9 @@ Run with one thread on a shared machine:
 
 from __future__ import annotations
 
+import nudgeseg  # noqa: F401  (before numpy: pins OpenBLAS's kernels, nudgeseg/__init__.py)
+
+# isort: split
 import argparse
 import os
 import platform

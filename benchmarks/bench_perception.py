@@ -14,6 +14,9 @@ peak resident memory of the process. Goals: perception step <= 25 ms (issue 12),
 
 from __future__ import annotations
 
+import nudgeseg  # noqa: F401  (before numpy: pins OpenBLAS's kernels, nudgeseg/__init__.py)
+
+# isort: split
 import os
 
 for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):

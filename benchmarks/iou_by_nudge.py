@@ -15,6 +15,9 @@ gives for it), and optionally plots the curves. This is how the default budget
 
 from __future__ import annotations
 
+import nudgeseg  # noqa: F401  (before numpy: pins OpenBLAS's kernels, nudgeseg/__init__.py)
+
+# isort: split
 import argparse
 import os
 from collections import defaultdict

@@ -16,6 +16,9 @@ to measure the rule.
 
 from __future__ import annotations
 
+import nudgeseg  # noqa: F401  (before numpy: pins OpenBLAS's kernels, nudgeseg/__init__.py)
+
+# isort: split
 import os
 from typing import Any
 

@@ -18,6 +18,9 @@ this script (and update ``FROZEN_PARAMS``) when they change much.
 
 from __future__ import annotations
 
+import nudgeseg  # noqa: F401  (before numpy: pins OpenBLAS's kernels, nudgeseg/__init__.py)
+
+# isort: split
 import argparse
 import dataclasses
 import os

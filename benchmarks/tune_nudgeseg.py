@@ -11,6 +11,9 @@ are NudgeSegConfig fields or "component.field" (e.g. "policy.distance_m").
 
 from __future__ import annotations
 
+import nudgeseg  # noqa: F401  (before numpy: pins OpenBLAS's kernels, nudgeseg/__init__.py)
+
+# isort: split
 import argparse
 import dataclasses
 import json

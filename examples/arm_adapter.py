@@ -11,6 +11,9 @@ table plane) and returns ``(contact, pushed_m)``, from the arm's force or positi
 
 from __future__ import annotations
 
+import nudgeseg  # noqa: F401  (before numpy: pins OpenBLAS's kernels, nudgeseg/__init__.py)
+
+# isort: split
 import numpy as np
 from numpy.typing import NDArray
 

@@ -29,6 +29,7 @@ from typing import Any
 import cv2
 import numpy as np
 import scipy.sparse as sp
+import sklearn
 from numpy.typing import NDArray
 from sklearn.cluster import DBSCAN
 
@@ -602,7 +603,11 @@ def _dbscan_on_graph(graph: sp.csr_matrix, config: ClusterConfig) -> NDArray[np.
     # < tau_d, so eps = tau_d admits every edge that passed Eqs. (2)-(4) and no other;
     # absent pairs are never neighbours however close they are.
     db = DBSCAN(eps=config.tau_d, min_samples=config.min_samples, metric="precomputed")
-    return np.asarray(db.fit(graph).labels_)
+    # The graph's distances are finite by construction and the parameters were checked
+    # by ClusterConfig, so scikit-learn's own checks are skipped: they were a quarter of
+    # a call on the few hundred points of a step (same labels, ~1 ms less a call).
+    with sklearn.config_context(assume_finite=True, skip_parameter_validation=True):
+        return np.asarray(db.fit(graph).labels_)
 
 
 def _relabel_by_area(labels: NDArray[np.uint16], min_area: int) -> NDArray[np.uint16]:
