@@ -19,7 +19,7 @@ Ground truth is read here, in the evaluation layer, only to explain the failures
 
 from __future__ import annotations
 
-import nudgeseg  # noqa: F401  (before numpy: pins OpenBLAS's kernels, nudgeseg/__init__.py)
+import nudgeseg  # noqa: F401  (before numpy: pins OpenBLAS's kernels, nudgeseg/_process.py)
 
 # isort: split
 import os

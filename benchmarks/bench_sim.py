@@ -8,7 +8,7 @@ nudge (servo, push, retract, settle, frame). Goals (issue 2): <= 0.15 s, <= 3 s,
 
 from __future__ import annotations
 
-import nudgeseg  # noqa: F401  (before numpy: pins OpenBLAS's kernels, nudgeseg/__init__.py)
+import nudgeseg  # noqa: F401  (before numpy: pins OpenBLAS's kernels, nudgeseg/_process.py)
 
 # isort: split
 import argparse

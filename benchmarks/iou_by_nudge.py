@@ -15,7 +15,7 @@ gives for it), and optionally plots the curves. This is how the default budget
 
 from __future__ import annotations
 
-import nudgeseg  # noqa: F401  (before numpy: pins OpenBLAS's kernels, nudgeseg/__init__.py)
+import nudgeseg  # noqa: F401  (before numpy: pins OpenBLAS's kernels, nudgeseg/_process.py)
 
 # isort: split
 import argparse

@@ -18,7 +18,7 @@ this script (and update ``FROZEN_PARAMS``) when they change much.
 
 from __future__ import annotations
 
-import nudgeseg  # noqa: F401  (before numpy: pins OpenBLAS's kernels, nudgeseg/__init__.py)
+import nudgeseg  # noqa: F401  (before numpy: pins OpenBLAS's kernels, nudgeseg/_process.py)
 
 # isort: split
 import argparse

@@ -11,7 +11,7 @@ are NudgeSegConfig fields or "component.field" (e.g. "policy.distance_m").
 
 from __future__ import annotations
 
-import nudgeseg  # noqa: F401  (before numpy: pins OpenBLAS's kernels, nudgeseg/__init__.py)
+import nudgeseg  # noqa: F401  (before numpy: pins OpenBLAS's kernels, nudgeseg/_process.py)
 
 # isort: split
 import argparse

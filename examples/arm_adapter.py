@@ -11,7 +11,7 @@ table plane) and returns ``(contact, pushed_m)``, from the arm's force or positi
 
 from __future__ import annotations
 
-import nudgeseg  # noqa: F401  (before numpy: pins OpenBLAS's kernels, nudgeseg/__init__.py)
+import nudgeseg  # noqa: F401  (before numpy: pins OpenBLAS's kernels, nudgeseg/_process.py)
 
 # isort: split
 import numpy as np

@@ -1,5 +1,5 @@
 """Importing nudgeseg pins OpenBLAS's kernels, so a seed gives the same run on every
-x86 machine (nudgeseg/__init__.py says why)."""
+x86 machine (nudgeseg/_process.py says why)."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import sys
 
 import pytest
 
-from nudgeseg import _cpu_has
+from nudgeseg import cpu_has
 
 
 def _python(code: str, **env_changes: str | None) -> str:
@@ -34,7 +34,7 @@ print(sorted({i["architecture"] for i in threadpool_info() if i["internal_api"] 
 
 
 def test_numpy_and_scipy_use_the_haswell_kernels_after_importing_nudgeseg() -> None:
-    if platform.machine().lower() not in ("x86_64", "amd64") or not _cpu_has("avx2", "fma"):
+    if platform.machine().lower() not in ("x86_64", "amd64") or not cpu_has("avx2", "fma"):
         pytest.skip("the kernels are pinned on x86 CPUs with AVX2 and FMA only")
     # Without the pin an AVX-512 machine loads the SkylakeX kernels here.
     assert _python(_ARCHITECTURES, OPENBLAS_CORETYPE=None) == "['Haswell']"
