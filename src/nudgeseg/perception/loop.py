@@ -727,7 +727,7 @@ class _Run:
                 motion.labels,
                 margin_px=cfg.termination.lost_margin_px,
             )
-        self._carry(fmap, refinement, crop)
+        self._carry(fmap, refinement, crop, propagated)
         self._believe(
             nudge,
             fmap,
@@ -835,11 +835,20 @@ class _Run:
         )
         return refinement, motion_j, motion_valid, clusters, propagated
 
-    def _carry(self, flow: ForwardMap, refinement: Refinement, box: Box) -> None:
-        """Carry the run's other masks (window, pile, regions) to the after grid; ``flow``
-        and ``refinement`` are of the crop ``box``, outside which the masks stay."""
+    def _carry(
+        self,
+        flow: ForwardMap,
+        refinement: Refinement,
+        box: Box,
+        propagated: NDArray[np.uint16],
+    ) -> None:
+        """Carry the run's other masks (window, pile, regions) to the after grid; ``flow``,
+        ``refinement`` and ``propagated`` (``Ĥ_j``) are of the crop ``box``, outside which
+        the masks stay."""
         close = self.cfg.masks.close_radius_px
-        self.window.carry(flow, close_radius_px=close, box=box)
+        # The window's newest hypothesis is H_i, which _propagate has warped already.
+        warped = (self.labels, propagated) if self.cfg.propagation else None
+        self.window.carry(flow, close_radius_px=close, box=box, warped=warped)
         self.pile = self.pile.copy()
         self.pile[box] = warp_mask(self.pile[box], flow, close_radius_px=close) | (
             refinement.labels > 0

@@ -138,24 +138,34 @@ class ConvergenceWindow:
         *,
         close_radius_px: int = 1,
         box: Box | None = None,
+        warped: tuple[NDArray[np.uint16], NDArray[np.uint16]] | None = None,
     ) -> None:
         """Warp every hypothesis of the window by a nudge's flow (before -> after), or
         its :class:`~nudgeseg.perception.masks.ForwardMap`.
 
         With ``box`` the flow is that crop's, ``(h, w, 2)``, and only the crop of each
         hypothesis moves; outside it a hypothesis stays as it is (the loop's crop holds
-        the pile, which holds every segment).
+        the pile, which holds every segment). ``warped`` is ``(h, moved)``: a hypothesis
+        of the window (the same object) that the caller has already warped by this flow
+        and closed by this radius (``moved``, of the crop with ``box``), taken as is.
+        The oldest hypothesis of a full window is dropped instead of carried: the next
+        :meth:`push` would drop it unread.
         """
+        hypotheses = self.hypotheses[-self.n :]
+
+        def moved(h: NDArray[np.uint16]) -> NDArray[np.uint16]:
+            if warped is not None and h is warped[0]:
+                return warped[1]
+            return warp_labels(h if box is None else h[box], flow, close_radius_px=close_radius_px)
+
         if box is None:
-            self.hypotheses = [
-                warp_labels(h, flow, close_radius_px=close_radius_px) for h in self.hypotheses
-            ]
+            self.hypotheses = [moved(h) for h in hypotheses]
             return
         carried = []
-        for h in self.hypotheses:
-            moved = h.copy()  # the window's hypotheses are also the run's records
-            moved[box] = warp_labels(h[box], flow, close_radius_px=close_radius_px)
-            carried.append(moved)
+        for h in hypotheses:
+            whole = h.copy()  # the window's hypotheses are also the run's records
+            whole[box] = moved(h)
+            carried.append(whole)
         self.hypotheses = carried
 
     def push(self, labels: NDArray[np.uint16]) -> float:
