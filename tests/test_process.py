@@ -10,7 +10,7 @@ import sys
 
 import pytest
 
-from nudgeseg import cpu_has
+from nudgeseg._process import cpu_has
 
 
 def _python(code: str, **env_changes: str | None) -> str:

@@ -1,6 +1,6 @@
 """NudgeSeg: zero-shot object segmentation by repeated physical interaction."""
 
-from nudgeseg._process import cpu_has, pin_openblas_kernels
+from nudgeseg._process import pin_openblas_kernels
 
 __version__ = "0.1.0"
 
@@ -8,4 +8,4 @@ __version__ = "0.1.0"
 # kernels on every x86 machine, so a seed gives the same run everywhere.
 pin_openblas_kernels()
 
-__all__ = ["__version__", "cpu_has", "pin_openblas_kernels"]
+__all__ = ["__version__", "pin_openblas_kernels"]
