@@ -740,3 +740,23 @@ def test_push_height_leaves_a_robot_without_the_keyword_pushing_from_the_table()
     ref = run_nudgeseg(FakeRobot(n_blobs=3, seed=0), _flow(), config=FAKE_CONFIG, seed=0)
     assert all(s.support_m == 0.0 for s in res.steps)
     assert np.array_equal(res.labels, ref.labels) and res.n_nudges == ref.n_nudges
+
+
+def test_the_motion_hook_gets_every_nudges_segmenter_inputs_and_they_replay_exactly() -> None:
+    robot = FakeRobot(n_blobs=3, seed=0)
+    calls: list[tuple] = []
+
+    def on_motion(before, after, box, flow, valid, motion) -> None:  # type: ignore[no-untyped-def]
+        calls.append((before.image[box].copy(), after.image[box].copy(), flow, valid, motion))
+        assert after.index > before.index
+        assert flow.shape[:2] == motion.labels.shape == before.image[box].shape
+
+    res = run_nudgeseg(
+        robot, _flow(), config=FAKE_CONFIG, seed=0, hooks=LoopHooks(on_motion=on_motion)
+    )
+    assert len(calls) == res.n_nudges
+    replay = DBSCANSegmenter(FAKE_CONFIG.cluster, min_area_px=FAKE_CONFIG.min_object_area_px)
+    for before, after, flow, valid, motion in calls:
+        again = replay.segment(before, after, flow, valid=valid)
+        np.testing.assert_array_equal(again.labels, motion.labels)
+    assert any(m.labels.any() for *_, m in calls)

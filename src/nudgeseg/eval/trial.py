@@ -311,6 +311,7 @@ def run_trial(
     step_pictures: bool = True,
     record: str | Path | None = None,
     reuse_scene: bool = False,
+    on_motion: Callable[..., None] | None = None,
 ) -> TrialOutcome:
     """Build the scene, run NudgeSeg through the simulated robot, score the result.
 
@@ -364,7 +365,12 @@ def run_trial(
                     flush=True,
                 )
 
-        hooks = LoopHooks(on_active=rec.on_active, on_step=on_step, on_belief=rec.on_belief)
+        hooks = LoopHooks(
+            on_active=rec.on_active,
+            on_step=on_step,
+            on_belief=rec.on_belief,
+            on_motion=on_motion,
+        )
         result = run_nudgeseg(driven, flow, config=spec.method, seed=spec.seed, hooks=hooks)
         gt = robot.oracle.labels(result.frame.index)
         scores = score_segmentation(result.labels, gt)

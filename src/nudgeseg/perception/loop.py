@@ -535,6 +535,17 @@ class LoopHooks:
     # (record, the belief after the step, the unexplored parts of the pile then); only
     # steps after the active step's pile was found, in the frame of the hypothesis
     on_belief: Callable[[StepRecord, PileBelief, tuple[NDArray[np.bool_], ...]], None] | None = None
+    # (frame before the nudge, frame after, the step's crop of the whole frame, what the
+    # segmenter was given: the crop's flow and its valid mask or None, and what it gave
+    # back), once per nudge, right after the motion segmentation; for studying or
+    # replaying the segmenter on the run's own inputs (benchmarks/score_segmenter.py)
+    on_motion: (
+        Callable[
+            [Frame, Frame, Box, NDArray[np.float32], NDArray[np.bool_] | None, MotionSegmentation],
+            None,
+        ]
+        | None
+    ) = None
 
 
 @dataclass(frozen=True)
@@ -712,6 +723,8 @@ class _Run:
             valid=valid,
         )
         t3 = time.perf_counter()
+        if self.hooks.on_motion is not None:
+            self.hooks.on_motion(before, after, crop, fr.flow, valid, motion)
         labels, pile = self.labels[crop], self.pile[crop]
         # Every mask of the step moves by the same flow: round it once.
         fmap = forward_map(fr.flow)
