@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import cv2
 import numpy as np
 import pytest
@@ -126,14 +128,48 @@ def test_a_relative_magnitude_bound_keeps_a_fast_rolling_body_whole() -> None:
     flow[..., 0] = np.where(body, speed, 0.0)
     steep = flow.copy()
     steep[..., 0] = np.where(body, 9.0 + 0.3 * (xx - W / 2), 0.0)  # 1.2 px per 4 px
-    fixed = ClusterConfig(compensate_camera=False)
+    fixed = ClusterConfig(compensate_camera=False, second_pass_grid_step=None)
     assert cluster_flow(flow, config=fixed).max() == 1
     assert cluster_flow(steep, config=fixed).max() != 1  # cut into bands, or all noise
-    relative = ClusterConfig(compensate_camera=False, tau_m_rel=0.1)
+    relative = ClusterConfig(compensate_camera=False, second_pass_grid_step=None, tau_m_rel=0.1)
     whole = cluster_flow(steep, config=relative)
     assert whole.max() == 1 and (whole[body] > 0).mean() > 0.95
     with pytest.raises(ValueError, match="tau_m_rel"):
         ClusterConfig(tau_m_rel=-0.1)
+    # The second pass on a lattice of stride 2 sees steps of 0.6 px: Eq. (3) as printed
+    # holds between its neighbours, and the body is one cluster again.
+    finer = cluster_flow(
+        steep, config=ClusterConfig(compensate_camera=False, second_pass_grid_step=2)
+    )
+    assert finer.max() == 1 and (finer[body] > 0).mean() > 0.95
+
+
+def test_the_second_pass_finds_a_thin_moving_object_and_keeps_the_first_pass_clusters() -> None:
+    # A bar 4 px wide (880 px) is one lattice column at stride 4: each sample has 4
+    # neighbours within tau_d, fewer than min_samples, so the first pass calls it noise.
+    # At stride 2 it is two columns wide and dense enough.
+    bar = np.zeros((H, W), bool)
+    bar[10:230, 251:255] = True
+    body = disc((110, 120), 45)
+    flow = polar_flow(bar, 3.0, 90.0) + polar_flow(body, 4.0, 0.0)
+    plain = ClusterConfig(compensate_camera=False, second_pass_grid_step=None)
+    first = cluster_flow(flow, config=plain)
+    assert first.max() == 1 and not first[bar].any()
+    both = cluster_flow(flow, config=dataclasses.replace(plain, second_pass_grid_step=2))
+    assert both.max() == 2
+    np.testing.assert_array_equal(both == 1, first == 1)  # the first pass's cluster as it was
+    assert iou(both == 2, bar) > 0.9
+    # Isolated only: a second-pass cluster next to a first-pass one is dropped.
+    near = polar_flow(bar, 3.0, 90.0) + polar_flow(disc((205, 120), 45), 4.0, 0.0)
+    isolated = dataclasses.replace(plain, second_pass_grid_step=2, second_pass_isolated=True)
+    assert cluster_flow(near, config=isolated).max() == 1
+    assert (
+        cluster_flow(near, config=dataclasses.replace(isolated, second_pass_isolated=False)).max()
+        == 2
+    )
+    for bad in (0, 9):
+        with pytest.raises(ValueError, match="second_pass_grid_step"):
+            ClusterConfig(second_pass_grid_step=bad)
 
 
 def test_neighbour_graph_is_exactly_the_conjunction_of_eqs_2_to_4() -> None:

@@ -71,6 +71,14 @@ class ClusterConfig:
     # 0.403 -> 0.420 and YCB 0.671 -> 0.678, but Rocks fell 0.772 -> 0.754 and GrassMoss
     # 0.740 -> 0.730 (neighbours pushed at similar speeds joined).
     tau_m_rel: float = 0.0
+    # Addition (not in the paper; None = off): the moving pixels that DBSCAN left in no
+    # cluster of an object's size are clustered once more, by the same Eqs. (2)-(4) and
+    # min_samples, on a lattice of this stride (see _cluster_moving). Clusters of the
+    # first pass stay as they are; with second_pass_isolated, a second-pass cluster that
+    # comes within 2 px of one of them is dropped (most often a rim or a face of the
+    # object that cluster moved, which as a segment of its own would cut it in two).
+    second_pass_grid_step: int | None = 2
+    second_pass_isolated: bool = True
     tau_a: float = 0.35  # τ_A, Eq. (4): max circular flow-angle difference of neighbours, rad
     min_samples: int = 8  # DBSCAN core-point neighbourhood size, the point itself included
     grid_step: int = 4  # subsampling stride of the clustered grid, pixels
@@ -126,6 +134,12 @@ class ClusterConfig:
         ):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        step = self.second_pass_grid_step
+        if step is not None and not (step >= 1 and self.tau_d > step):
+            raise ValueError(
+                f"second_pass_grid_step must be None or >= 1 and below tau_d={self.tau_d}, "
+                f"got {step}"
+            )
         for name in ("min_samples", "homography_step"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -629,7 +643,58 @@ def _relabel_by_area(labels: NDArray[np.uint16], min_area: int) -> NDArray[np.ui
 def _cluster_moving(
     flow: NDArray[np.float32], moving: NDArray[np.bool_], config: ClusterConfig, min_area: int
 ) -> NDArray[np.uint16]:
-    """Cluster the ``moving`` pixels of ``flow`` on the grid and label them at full res."""
+    """Cluster the ``moving`` pixels of ``flow`` on the grid and label them at full res.
+
+    With ``second_pass_grid_step`` (an addition), the moving pixels that the first pass
+    left in no cluster of ``min_area`` are clustered again on a lattice of that stride
+    (2 px against 4), by the same Eqs. (2)-(4) and ``min_samples``, and its clusters of
+    ``min_area`` join the first pass's, which stay as they are. The finer lattice helps
+    where the coarse one cannot link a moving object:
+
+    - a thin object (a marker, a screwdriver's shaft) is two or three lattice columns
+      wide at stride 4, and with part of it not moving its samples have fewer than
+      ``min_samples`` neighbours within ``tau_d``: all noise. At stride 2 they have four
+      times as many;
+    - a rolling or turning object's flow changes across it in proportion to its speed;
+      neighbours 2 px apart differ by half as much as neighbours 4 px apart, so a flow
+      gradient twice as steep still satisfies Eq. (3)'s fixed ``tau_m``.
+
+    The first pass's clusters, and so whatever it separated, are unchanged; only motion
+    it could not group gets a second chance. With ``second_pass_isolated`` (the default)
+    only second-pass clusters that come no nearer than 2 px to a first-pass cluster are
+    kept: next to one, the leftover is mostly a rim or a face of the object that cluster
+    moved, and a segment of its own there cuts the object in two.
+
+    Measured (tuning seeds; ``benchmarks/score_segmenter.py`` on the recorded nudges of
+    the default method, each moved object's best-matching cluster, mean IoU without /
+    with): ycb-more 0.344 / 0.373, GrassMoss 0.543 / 0.555, Rocks 0.483 / 0.485, YCB
+    0.540 / 0.546. Whole runs, paired (mean IoU without / with): ycb-more seeds 0-49
+    0.458 / 0.477, YCB 0-89 0.654 / 0.662, Rocks 0-19 0.710 / 0.726, GrassMoss 0-19
+    0.737 / 0.734; keeping the clusters next to first-pass ones too: YCB 0-89 0.646,
+    ycb-more 20-49 0.498 against 0.507 (they cut objects: "partly" 13 -> 18 % on YCB).
+    """
+    labels = _cluster_pass(flow, moving, config, min_area)
+    step = config.second_pass_grid_step
+    if step is None:
+        return labels
+    left = moving & (labels == 0)
+    if np.count_nonzero(left) < min_area:
+        return labels
+    more = _cluster_pass(flow, left, dataclasses.replace(config, grid_step=step), min_area)
+    if more.any() and config.second_pass_isolated and labels.any():
+        near = cv2.dilate((labels > 0).view(np.uint8), np.ones((5, 5), np.uint8)).view(bool)
+        more[np.isin(more, more[near])] = 0
+    if not more.any():
+        return labels
+    top = int(labels.max())
+    combined = np.where(more > 0, more.astype(np.uint32) + top, labels).astype(np.uint16)
+    return _relabel_by_area(combined, min_area)
+
+
+def _cluster_pass(
+    flow: NDArray[np.float32], moving: NDArray[np.bool_], config: ClusterConfig, min_area: int
+) -> NDArray[np.uint16]:
+    """One DBSCAN pass over the ``moving`` pixels on the grid, labels at full res."""
     h, w = moving.shape
     s = config.grid_step
     off = s // 2

@@ -344,6 +344,13 @@ ADDITIONS: dict[str, Addition] = _additions(
         "each cluster's affine motion competes with the table's for the pixels at its edge",
     ),
     Addition(
+        "second-pass",
+        "II-B",
+        "cluster.second_pass_grid_step",
+        None,
+        "moving pixels no cluster took are clustered again on a lattice twice as fine",
+    ),
+    Addition(
         "split-disconnected",
         "II-B",
         "cluster.split_disconnected",
