@@ -172,6 +172,26 @@ def test_the_second_pass_finds_a_thin_moving_object_and_keeps_the_first_pass_clu
             ClusterConfig(second_pass_grid_step=bad)
 
 
+def test_the_second_pass_skips_only_leftovers_too_small_for_a_cluster() -> None:
+    # Two bars of 480 px, 6 px apart (closer than tau_d = 8.5: DBSCAN can link them) hold
+    # 960 px together: kept. The same bars 20 px apart, and a speck, cannot give a
+    # cluster of 800 px: dropped before the second pass.
+    from nudgeseg.perception.cluster import _linkable_parts
+
+    near = np.zeros((H, W), bool)
+    near[20:140, 40:44] = True
+    near[20:140, 50:54] = True
+    far = np.zeros((H, W), bool)
+    far[20:140, 200:204] = True
+    far[20:140, 224:228] = True
+    speck = np.zeros((H, W), bool)
+    speck[200:210, 100:110] = True
+    kept = _linkable_parts(near | far | speck, tau_d=8.5, min_area=800)
+    assert kept is not None
+    np.testing.assert_array_equal(kept, near)
+    assert _linkable_parts(far | speck, tau_d=8.5, min_area=800) is None
+
+
 def test_neighbour_graph_is_exactly_the_conjunction_of_eqs_2_to_4() -> None:
     rng = np.random.default_rng(0)
     step = 4

@@ -677,8 +677,8 @@ def _cluster_moving(
     step = config.second_pass_grid_step
     if step is None:
         return labels
-    left = moving & (labels == 0)
-    if np.count_nonzero(left) < min_area:
+    left = _linkable_parts(moving & (labels == 0), config.tau_d, min_area)
+    if left is None:
         return labels
     more = _cluster_pass(flow, left, dataclasses.replace(config, grid_step=step), min_area)
     if more.any() and config.second_pass_isolated and labels.any():
@@ -689,6 +689,31 @@ def _cluster_moving(
     top = int(labels.max())
     combined = np.where(more > 0, more.astype(np.uint32) + top, labels).astype(np.uint16)
     return _relabel_by_area(combined, min_area)
+
+
+def _linkable_parts(
+    mask: NDArray[np.bool_], tau_d: float, min_area: int
+) -> NDArray[np.bool_] | None:
+    """``mask`` less its parts that cannot hold a cluster of ``min_area`` pixels; None if
+    nothing is left.
+
+    DBSCAN links two samples only if they are closer than ``tau_d``, and a cluster's
+    pixels lie within a lattice step of its samples, so every cluster lies in one
+    connected part of ``mask`` grown by ``tau_d / 2``. A part holding fewer than
+    ``min_area`` pixels of ``mask`` cannot give a cluster that :func:`_relabel_by_area`
+    keeps; dropping it first gives the same clusters and spares the second pass the
+    scattered leftovers of the first.
+    """
+    if np.count_nonzero(mask) < min_area:
+        return None
+    grown = cv2.dilate(mask.view(np.uint8), disk(int(np.ceil(tau_d / 2))))
+    n, parts = cv2.connectedComponents(grown, connectivity=8)
+    counts = np.bincount(parts[mask], minlength=n)
+    keep = counts >= min_area
+    keep[0] = False
+    if not keep.any():
+        return None
+    return mask & keep[parts]
 
 
 def _cluster_pass(
