@@ -47,8 +47,9 @@ from typing import Any
 import numpy as np
 from _tuning import map_trials, parse_seeds
 
-#: An object counts as moved in a nudge from this translation (mm) or rotation (degrees).
-MOVED_MM, MOVED_DEG = 3.0, 3.0
+#: An object counts as moved in a nudge from this translation (m) or rotation (degrees)
+#: (``nudgeseg.eval.anatomy.moved_between``; the anatomy's own bound on rotation is 5°).
+MOVED_M, MOVED_DEG = 0.003, 3.0
 #: Objects with fewer pixels in the crop than this are not scored.
 MIN_VISIBLE_PX = 200
 
@@ -60,6 +61,7 @@ def _set_name(objects: str) -> str:
 def _record_one(job: tuple[str, int, str | None, str]) -> str:
     objects, seed, ycb_dir, folder = job
     os.environ.setdefault("MUJOCO_GL", "egl")
+    from nudgeseg.eval.anatomy import AnatomyConfig, moved_between
     from nudgeseg.eval.trial import TrialSpec, run_trial
 
     path = Path(folder) / f"{_set_name(objects)}_{seed}.npz"
@@ -86,16 +88,12 @@ def _record_one(job: tuple[str, int, str | None, str]) -> str:
         step_pictures=False,
         on_motion=on_motion,
     )
+    bounds = AnatomyConfig(moved_translation_m=MOVED_M, moved_rotation_deg=MOVED_DEG)
     arrays: dict[str, np.ndarray] = {}
     meta = []
     for i, c in enumerate(calls):
         poses_i, poses_j = o.oracle.object_poses(c["bi"]), o.oracle.object_poses(c["ai"])
-        moved = []
-        for k in range(len(poses_i)):
-            shift = float(np.linalg.norm(poses_j[k][:3, 3] - poses_i[k][:3, 3])) * 1000
-            turn = poses_i[k][:3, :3].T @ poses_j[k][:3, :3]
-            deg = float(np.degrees(np.arccos(np.clip((np.trace(turn) - 1) / 2, -1, 1))))
-            moved.append([shift, deg])
+        moved = moved_between(poses_i, poses_j, config=bounds).tolist()
         arrays[f"{i}_gt"] = o.oracle.labels(c["bi"])[c["box"]]
         for name in ("before", "after", "flow", "labels"):
             arrays[f"{i}_{name}"] = c[name]
@@ -152,8 +150,8 @@ def _score_one(job: tuple[str, str | None, str]) -> tuple[str, dict[str, float]]
             minlength=(k_max + 1) * (g_max + 1),
         ).reshape(k_max + 1, g_max + 1)[1:]
         sizes = np.bincount(gt.ravel(), minlength=g_max + 1)
-        for k, (shift, deg) in enumerate(c["moved"], start=1):
-            if k > g_max or sizes[k] < MIN_VISIBLE_PX or (shift < MOVED_MM and deg < MOVED_DEG):
+        for k, moved in enumerate(c["moved"], start=1):
+            if k > g_max or sizes[k] < MIN_VISIBLE_PX or not moved:
                 continue
             t["objects"] += 1
             if k_max:
