@@ -113,6 +113,38 @@ def test_network_has_declared_shapes_and_starts_as_dis() -> None:
     assert float(out[:, 2:].mean()) == pytest.approx(TINY.initial_rho, abs=0.2)
 
 
+def test_full_resolution_rho_reads_its_evidence_pixel_by_pixel() -> None:
+    net = build_refine_network(RefineConfig(channels=(4, 4, 4), full_rho=True), seed=0)
+    x = torch.randn(1, 8, 32, 48)
+    x[:, 7] = (x[:, 7] > 1.0).float()  # the out-of-view flag is 0 or 1
+    with torch.no_grad():
+        flow, rho = net.full(net(x, torch.randn(1, 2, 16, 24)))
+        feats = net.rho_features(flow, rho, x)
+        full = net.full_rho(flow, rho, x)
+        err = net.full_error(flow, rho, x)
+    assert feats.shape == (1, 12, 32, 48) and full.shape == rho.shape == err.shape
+    assert float(feats.min()) >= 0.0
+    assert torch.allclose(feats[:, 2:4], (x[:, 5:7] * net.config.loop_scale).abs())
+    assert torch.allclose(feats[:, 4:6], (flow - x[:, 3:5] * 16.0).abs())
+    assert torch.equal(feats[:, 6], feats[:, 7]) and torch.equal(feats[:, 6], x[0, 2].abs()[None])
+    # softplus(rho)^2 is the predicted L1 error, the head's output
+    predicted = torch.nn.functional.softplus(full) ** 2
+    assert torch.allclose(predicted, err, rtol=1e-3, atol=1e-6)
+    # the head works pixel by pixel: evidence changed at one pixel changes rho there only
+    x2 = x.clone()
+    x2[0, 5, 10, 20] += 5.0
+    with torch.no_grad():
+        diff = (net.full_error(flow, rho, x2) - err).abs()
+    assert float(diff[0, 0, 10, 20]) > 0.0
+    diff[0, 0, 10, 20] = 0.0
+    assert float(diff.max()) == 0.0
+    # Without full_rho there is no head and rho passes through.
+    plain = build_refine_network(TINY, seed=0)
+    assert plain.rho_head is None and plain.full_rho(flow, rho, x) is rho
+    with pytest.raises(ValueError, match="full_rho"):
+        plain.full_error(flow, rho, x)
+
+
 def test_head_blends_dis_flow_of_the_chosen_neighbour() -> None:
     # all weight on one offset: the output is the DIS flow shifted from that neighbour
     net = build_refine_network(RefineConfig(channels=(4, 4, 4), dilations=(2,)), seed=0)
@@ -184,6 +216,19 @@ def test_bad_weights_name_the_file(tmp_path: Path) -> None:
     torch.save(blob, tmp_path / "w.pt")
     with pytest.raises(WeightsError, match="w.pt.*do not fit"):
         load_refine_weights(tmp_path / "w.pt")
+
+
+def test_a_weights_file_may_carry_its_rho_scale(tmp_path: Path, shipped: LearnedFlow) -> None:
+    from nudgeseg.perception.flow import rho_scale
+
+    assert rho_scale(shipped) == LearnedFlow.rho_scale == 2.5  # the shipped file has none
+    net = build_refine_network(TINY)
+    own = LearnedFlow(save_refine_weights(tmp_path / "own.pt", net, meta={"rho_scale": 1.25}))
+    assert rho_scale(own) == 1.25 and rho_scale(shipped) == 2.5
+    for bad in (0.0, -1.0, "two", float("nan")):
+        path = save_refine_weights(tmp_path / "bad.pt", net, meta={"rho_scale": bad})
+        with pytest.raises(WeightsError, match="bad.pt has rho_scale"):
+            LearnedFlow(path)
 
 
 def test_shipped_weights_load_offline_and_are_small(shipped: LearnedFlow) -> None:

@@ -14,7 +14,11 @@ torch = pytest.importorskip("torch", reason="training the PWC-Net needs torch==2
 from nudgeseg import io  # noqa: E402
 from nudgeseg.perception.flow import warp_by_flow  # noqa: E402
 from nudgeseg.perception.pwc import PWCConfig, load_weights  # noqa: E402
-from nudgeseg.perception.refine import RefineConfig, load_refine_weights  # noqa: E402
+from nudgeseg.perception.refine import (  # noqa: E402
+    RefineConfig,
+    build_refine_network,
+    load_refine_weights,
+)
 from nudgeseg.train import cli_flow  # noqa: E402
 from nudgeseg.train.flow_data import (  # noqa: E402
     HELDOUT_SEED_BASE,
@@ -32,6 +36,7 @@ from nudgeseg.train.train_flow import (  # noqa: E402
     make_batch,
     recipe,
     train_flow,
+    train_rho_head,
 )
 
 torch.set_num_threads(1)
@@ -214,6 +219,35 @@ def test_make_batch_keeps_hidden_pixels_only_when_asked() -> None:
 
 
 @pytest.mark.slow
+def test_rho_head_trains_alone_on_a_learned_flow_and_resumes(tmp_path: Path) -> None:
+    data = synthetic_arrays()
+    small = RefineConfig(channels=(4, 4, 4))
+    cfg = FlowTrainConfig(
+        batch_size=2, crop=(64, 64), warmup_steps=1, checkpoint_every_s=1e9, hidden_weight=1.0
+    )
+    first = tmp_path / "first.pt"
+    train_flow(first, 0.01, config=cfg, network=small, data=data, progress=False)
+    out = tmp_path / "rho.pt"
+    train_rho_head(first, out, 0.02, config=cfg, data=data, progress=False)
+    net0, meta0 = load_refine_weights(first)
+    net, meta = load_refine_weights(out)
+    assert net.config == RefineConfig(channels=(4, 4, 4), full_rho=True)
+    assert meta["rho_stage_steps"] >= 1 and meta["steps"] == meta0["steps"]
+    s0, s1 = net0.state_dict(), net.state_dict()
+    # every weight of the first stage is kept as it was; the head has left its start
+    assert all(torch.equal(s0[k], s1[k]) for k in s0)
+    assert set(s1) - set(s0) == {k for k in s1 if k.startswith("rho_head.")}
+    start = build_refine_network(net.config, seed=0).state_dict()
+    assert any(not torch.equal(s1[k], start[k]) for k in s1 if k.startswith("rho_head."))
+    train_rho_head(first, out, 0.04, config=cfg, data=data, progress=False)
+    _, meta2 = load_refine_weights(out)
+    assert meta2["rho_stage_steps"] > meta["rho_stage_steps"]
+    assert meta2["rho_stage_minutes"] >= 0.04
+    with pytest.raises(ValueError, match="minutes"):
+        train_rho_head(first, out, 0.0, config=cfg, data=data, progress=False)
+
+
+@pytest.mark.slow
 def test_train_learned_flow_writes_loadable_weights_and_resumes(tmp_path: Path) -> None:
     data = synthetic_arrays()
     small = RefineConfig(channels=(4, 4, 4))
@@ -314,4 +348,11 @@ def test_train_flow_command_parses() -> None:
     assert parse(["train-flow", "--out", "w.pt", "--minutes", "1", "--model", "pwc"]).model == "pwc"
     args.minutes = 0
     with pytest.raises(ValueError, match="--minutes"):
+        args.func(args)
+    args = parse(["train-flow", "--out", "w.pt", "--minutes", "1", "--rho-head-from", "x.pt"])
+    assert args.rho_head_from == "x.pt"
+    with pytest.raises(ValueError, match="x.pt is not a file"):
+        args.func(args)
+    args.model = "pwc"
+    with pytest.raises(ValueError, match="--model learned"):
         args.func(args)

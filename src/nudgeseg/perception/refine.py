@@ -104,6 +104,11 @@ class RefineConfig:
     epsilon: float = 1e-3  # eps of Eq. (7)
     dis_preset: Literal["ultrafast", "fast", "medium"] = "ultrafast"  # the DIS under it
     dis_finest_scale: int | None = 1  # its finest level (the method's default DIS)
+    # A second rho at full resolution (RefineNet.full_rho): the network's rho, upsampled,
+    # plus a per-pixel correction from evidence that is sharp where the stride-2 rho is
+    # smooth (DIS's forward-backward loop, its residual, the refinement's change of the
+    # flow, the out-of-view flag); trained with Eq. (7) after the rest (docs/flow.md).
+    full_rho: bool = False
 
     def __post_init__(self) -> None:
         if len(self.channels) != 3 or any(int(c) < 1 for c in self.channels):
@@ -281,7 +286,8 @@ class LearnedFlow(ImageFlowEstimator):
     # object's rim where DIS's forward-backward error is high on its occluded band only;
     # the loop's rho bounds (tuned for DIS) are scaled by this. Chosen on Rocks tuning
     # seeds (docs/flow.md): x1 ended every trial on the nudge budget; x1.5 and x4 scored
-    # lower than x2.5 on seeds 0-29.
+    # lower than x2.5 on seeds 0-29. The default of weights files without a "rho_scale"
+    # in their meta (those of the first stage alone); the shipped file carries its own.
     rho_scale = 2.5
 
     def __init__(
@@ -299,6 +305,14 @@ class LearnedFlow(ImageFlowEstimator):
                 raise ValueError(f"num_threads must be >= 1, got {num_threads}")
             torch.set_num_threads(int(num_threads))
         self.net, self.meta = load_refine_weights(weights)
+        # A weights file may carry its own scale (meta "rho_scale"): its rho's units
+        # against the loop's bounds belong to the training that made it.
+        scale = self.meta.get("rho_scale", type(self).rho_scale)
+        if not (isinstance(scale, int | float) and np.isfinite(scale) and scale > 0):
+            raise WeightsError(
+                f"{weights or REFINE_WEIGHTS} has rho_scale {scale!r}; it must be > 0"
+            )
+        self.rho_scale = float(scale)
         config = getattr(self.net, "config", None)
         assert isinstance(config, RefineConfig)
         self.config = config
@@ -328,9 +342,18 @@ class LearnedFlow(ImageFlowEstimator):
         x = refine_inputs(reference, moving, forward, backward, self.config)
         half = half_flow(forward)
         with torch.inference_mode():
-            out = self.net(
-                torch.from_numpy(x)[None], torch.from_numpy(half).permute(2, 0, 1)[None]
-            )[0]
+            xt = torch.from_numpy(x)[None]
+            out = self.net(xt, torch.from_numpy(half).permute(2, 0, 1)[None])
+            if self.config.full_rho:
+                net: Any = self.net
+                flow_up, rho_up = net.full(out)
+                unc = net.full_error(flow_up, rho_up, xt).sum(1)[0, :h, :w].numpy()
+                flow = flow_up[0].permute(1, 2, 0)[:h, :w].contiguous().numpy()
+                return FlowResult(
+                    flow=np.ascontiguousarray(flow, dtype=np.float32),
+                    uncertainty=np.ascontiguousarray(unc, dtype=np.float32),
+                )
+            out = out[0]
             out = torch.cat([out[:2], refine_uncertainty(out[None, 2:])], 0)
             out_np = out.permute(1, 2, 0).contiguous().numpy()
         # bilinear x2 with half-pixel centres, as RefineNet.full (align_corners=False);

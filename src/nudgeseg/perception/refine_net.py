@@ -15,7 +15,11 @@ from torch.nn import functional as fn
 
 from nudgeseg.perception.refine import RefineConfig
 
-__all__ = ["RefineNet", "neighbour_offsets"]
+__all__ = ["RefineNet", "neighbour_offsets", "RHO_FEATURES", "RHO_HIDDEN"]
+
+RHO_FEATURES = 6  # pieces of evidence of the full-resolution rho (RefineNet.rho_features)
+RHO_HIDDEN = 16  # hidden units of its head
+RHO_FLOOR = 1e-6  # least expected error it predicts, px
 
 
 def _conv(cin: int, cout: int, *, stride: int = 1, dilation: int = 1) -> Any:
@@ -67,6 +71,19 @@ class RefineNet(nn.Module):  # type: ignore[misc]
         # the 9.4 ms of a 256x336 crop
         self.dec1 = nn.Sequential(nn.Conv2d(c2 + c1, c1, 1), nn.LeakyReLU(0.1), _conv(c1, c1))
         self.head = nn.Conv2d(c1, len(self.offsets) + 4, 1)
+        # The full-resolution rho (config.full_rho): a per-pixel MLP, shared by the two
+        # flow channels, from RHO_FEATURES pieces of evidence to the expected error.
+        self.rho_head = (
+            nn.Sequential(
+                nn.Linear(RHO_FEATURES, RHO_HIDDEN),
+                nn.LeakyReLU(0.1),
+                nn.Linear(RHO_HIDDEN, RHO_HIDDEN),
+                nn.LeakyReLU(0.1),
+                nn.Linear(RHO_HIDDEN, 1),
+            )
+            if config.full_rho
+            else None
+        )
         for m in self.modules():
             if isinstance(m, nn.Conv2d) and m.bias is not None:
                 nn.init.kaiming_normal_(m.weight, a=0.1, nonlinearity="leaky_relu")
@@ -101,6 +118,60 @@ class RefineNet(nn.Module):  # type: ignore[misc]
             mixed = mixed + w[:, i : i + 1] * fp[:, :, p + dy : p + dy + h, p + dx : p + dx + wd]
         refined = mixed + out[:, k : k + 2] * self.config.correction_scale
         return torch.cat([refined, out[:, k + 2 :]], 1)
+
+    def full_rho(self, flow: torch.Tensor, rho: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """The full-resolution rho logits (B, 2, H, W) from :meth:`full`'s refined flow
+        and rho and the network's inputs ``x`` (B, 8, H, W); without
+        ``config.full_rho``, ``rho`` itself.
+
+        Per pixel and flow channel, a small MLP (``rho_head``) maps the log of the
+        evidence of :meth:`rho_features` to the expected absolute error ``E`` (what
+        ``softplus(rho)**2`` predicts, Eq. 7: a softplus keeps it positive), turned back
+        into a logit, ``softplus^-1(sqrt(E))``. It is trained with Eq. (7) after the rest
+        of the network (:func:`nudgeseg.train.train_flow.train_rho_head`).
+        """
+        if self.rho_head is None:
+            return rho
+        return torch.log(torch.expm1(self.full_error(flow, rho, x).sqrt()))
+
+    def full_error(self, flow: torch.Tensor, rho: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """``E`` of :meth:`full_rho` (B, 2, H, W), pixels: ``softplus(full_rho)**2``
+        without the round trip through the logit (what inference hands on)."""
+        if self.rho_head is None:
+            raise ValueError("full_error needs a network built with RefineConfig(full_rho=True)")
+        f = torch.log1p(self.rho_features(flow, rho, x))
+        b, _, h, w = f.shape
+        # (B, C*F, H, W) -> (B, C, H, W, F): the head runs on the last axis
+        per = f.view(b, RHO_FEATURES, 2, h, w).permute(0, 2, 3, 4, 1)
+        return fn.softplus(self.rho_head(per)[..., 0]) + RHO_FLOOR
+
+    def rho_features(self, flow: torch.Tensor, rho: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """Per-pixel evidence for the full-resolution rho, (B, 2 * RHO_FEATURES, H, W),
+        each non-negative, two channels (x, y) per piece of evidence:
+
+        - softplus(rho)**2, the network's predicted error, upsampled, px;
+        - |loop|, DIS's forward-backward loop as the input holds it, px: sharp at the
+          pixel whose flow fails its round trip;
+        - |refined - DIS|, where the network moved the flow, px;
+        - |residual|, the brightness-constancy residual of DIS's warp (normalised grey);
+        - the out-of-view flag;
+        - the reference frame's gradient, |dI/du| + |dI/dv| (normalised grey): texture.
+
+        The last three are the same in both channels.
+        """
+        c = self.config
+        loop = x[:, 5:7] * c.loop_scale
+        dis = x[:, 3:5] * c.flow_scale
+        ref = x[:, 0:1]
+        grad = torch.zeros_like(ref)
+        grad[..., :, 1:-1] += (ref[..., :, 2:] - ref[..., :, :-2]).abs()
+        grad[..., 1:-1, :] += (ref[..., 2:, :] - ref[..., :-2, :]).abs()
+        both = [x[:, 2:3].abs(), x[:, 7:8], grad]
+        return torch.cat(
+            [fn.softplus(rho) ** 2, loop.abs(), (flow - dis).abs()]
+            + [t.expand(-1, 2, -1, -1) for t in both],
+            1,
+        )
 
     @staticmethod
     def full(out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -39,7 +39,7 @@ def cmd_train_flow(args: argparse.Namespace) -> int:
     """Train the learned flow or the PWC-Net (``nudgeseg train-flow``)."""
     from nudgeseg import io
     from nudgeseg.sim.gl import require_renderer
-    from nudgeseg.train.train_flow import checkpoint_path, recipe, train_flow
+    from nudgeseg.train.train_flow import checkpoint_path, recipe, train_flow, train_rho_head
 
     if not args.minutes > 0:
         raise ValueError(f"--minutes must be > 0, got {args.minutes}")
@@ -49,6 +49,13 @@ def cmd_train_flow(args: argparse.Namespace) -> int:
     io.check_output_dir(out_path.parent, what="--out's folder")
     if args.cache is not None:
         io.check_output_dir(args.cache, what="--cache")
+    if args.rho_head_from is not None:
+        if args.model != "learned":
+            raise ValueError(
+                "--rho-head-from trains the rho head of the learned flow: --model learned"
+            )
+        if not Path(args.rho_head_from).is_file():
+            raise ValueError(f"--rho-head-from {args.rho_head_from} is not a file")
     require_renderer()
     base, network = recipe(args.model)
     kwargs: dict[str, Any] = {}
@@ -65,14 +72,24 @@ def cmd_train_flow(args: argparse.Namespace) -> int:
     if not args.no_resume and ckpt.exists():
         print(f"resuming from {ckpt}", flush=True)
     t0 = time.perf_counter()
-    out = train_flow(
-        args.out,
-        args.minutes,
-        config=config,
-        network=network,
-        resume=not args.no_resume,
-        seed=args.seed,
-    )
+    if args.rho_head_from is not None:
+        out = train_rho_head(
+            args.rho_head_from,
+            args.out,
+            args.minutes,
+            config=config,
+            resume=not args.no_resume,
+            seed=args.seed,
+        )
+    else:
+        out = train_flow(
+            args.out,
+            args.minutes,
+            config=config,
+            network=network,
+            resume=not args.no_resume,
+            seed=args.seed,
+        )
     print(f"weights written to {out} ({time.perf_counter() - t0:.0f} s); checkpoint {ckpt}")
     return 0
 
@@ -181,6 +198,13 @@ def add_parsers(subparsers: Any) -> None:
     )
     p.add_argument(
         "--no-resume", action="store_true", help="start afresh even if <out>.ckpt exists"
+    )
+    p.add_argument(
+        "--rho-head-from",
+        default=None,
+        metavar="WEIGHTS",
+        help="the recipe's second stage: train only the full-resolution rho head on top of "
+        "these learned-flow weights (the first stage's --out) and write --out",
     )
     p.set_defaults(func=cmd_train_flow)
 

@@ -69,6 +69,8 @@ __all__ = [
     "checkpoint_path",
     "MODELS",
     "recipe",
+    "train_rho_head",
+    "rho_head_batch",
 ]
 
 
@@ -522,6 +524,159 @@ def train_flow(
             history.append({"step": step, "elapsed_s": elapsed, "loss": run_loss, "epe": run_epe})
         bar.update(int(min(elapsed, budget_s)) - bar.n)
         bar.set_postfix(step=step, loss=f"{run_loss:.3f}", epe=f"{run_epe:.2f}", refresh=False)
+        if time.perf_counter() - last_save > config.checkpoint_every_s:
+            save()
+            last_save = time.perf_counter()
+    bar.close()
+    save()
+    return out
+
+
+# ------------------------------------------------------- the full-resolution rho stage
+
+
+def rho_head_batch(net: Any, batch: Batch, network: RefineConfig) -> tuple[Any, ...]:
+    """The inputs of the rho head's loss for a batch: (refined flow, upsampled rho,
+    network inputs, target flow, loss weight), with no gradient through the network."""
+    import torch
+
+    xs, halves = [], []
+    for a, b in zip(batch.image0, batch.image1, strict=True):
+        a8 = np.clip(np.rint(a), 0, 255).astype(np.uint8)
+        b8 = np.clip(np.rint(b), 0, 255).astype(np.uint8)
+        fwd, bwd = dis_flows(a8, b8, network)
+        xs.append(refine_inputs(a8, b8, fwd, bwd, network))
+        halves.append(half_flow(fwd))
+    x = torch.from_numpy(np.stack(xs))
+    half = torch.from_numpy(np.stack(halves)).permute(0, 3, 1, 2).contiguous()
+    with torch.no_grad():
+        flow_up, rho_up = net.full(net(x, half))
+    target = torch.from_numpy(batch.flow).permute(0, 3, 1, 2).contiguous()
+    weight = torch.from_numpy(batch.weight)[:, None]
+    return flow_up, rho_up, x, target, weight
+
+
+def train_rho_head(
+    weights: str | Path,
+    out: str | Path,
+    minutes: float,
+    *,
+    config: FlowTrainConfig | None = None,
+    resume: bool = True,
+    progress: bool = True,
+    seed: int = 0,
+    data: PairArrays | None = None,
+    learning_rate: float = 3e-3,
+) -> Path:
+    """Second stage of the learned flow's recipe: train its full-resolution rho head.
+
+    Loads the learned-flow ``weights`` (a file of the first stage, :func:`train_flow`),
+    adds the head of the full-resolution rho of ``RefineConfig.full_rho``
+    (:meth:`~nudgeseg.perception.refine_net.RefineNet.full_rho`) and trains it alone,
+    every other weight frozen, for ``minutes`` of wall-clock time
+    with Eq. (7) on the network's (detached) refined flow: visible and hidden pixels
+    alike (``config.hidden_weight``), as rho was trained. Adam, ``learning_rate`` on a
+    cosine over the time budget. Checkpoints to ``<out>.ckpt`` every
+    ``config.checkpoint_every_s`` and resumes from it; ``out`` is rewritten at every
+    checkpoint. Returns ``out``.
+    """
+    import torch
+    from tqdm import tqdm
+
+    from nudgeseg.perception.refine import load_refine_weights
+
+    if not minutes > 0:
+        raise ValueError(f"minutes must be > 0, got {minutes}")
+    base_cfg, _ = recipe("learned")
+    config = base_cfg if config is None else config
+    first, first_meta = load_refine_weights(weights)
+    first_config = getattr(first, "config", None)
+    assert isinstance(first_config, RefineConfig)
+    network = dataclasses.replace(first_config, full_rho=True)
+    net: Any = build_refine_network(network, seed=seed)
+    state = {k: v for k, v in first.state_dict().items() if not k.startswith("rho_head.")}
+    missing, unexpected = net.load_state_dict(state, strict=False)
+    if unexpected or any(not k.startswith("rho_head.") for k in missing):
+        raise ValueError(f"{weights} does not fit the learned flow: {missing} {unexpected}")
+    for name, p in net.named_parameters():
+        p.requires_grad_(name.startswith("rho_head."))
+    net.eval()  # no batch statistics anywhere; the frozen part stays as trained
+    head = [p for p in net.parameters() if p.requires_grad]
+    opt = torch.optim.Adam(head, lr=learning_rate)
+    torch.set_num_threads(config.threads)
+    out = Path(out)
+    if out.parent and not out.parent.exists():
+        raise ValueError(f"the folder of the weights file {out} does not exist")
+    if data is None:
+        cache = Path(config.cache_dir)
+        build_cache(cache, config.n_pairs, seed_base=TRAIN_SEED_BASE, progress=progress)
+        data = load_cache(cache, limit=config.n_pairs)
+    rng = np.random.default_rng(seed)
+    budget_s = 60.0 * float(minutes)
+    step, elapsed = 0, 0.0
+    ckpt = checkpoint_path(out)
+    if resume and ckpt.exists():
+        st = torch.load(ckpt, map_location="cpu", weights_only=False)
+        net.load_state_dict(st["model"])
+        opt.load_state_dict(st["optimizer"])
+        step, elapsed = st["step"], st["elapsed_s"]
+        rng.bit_generator.state = st["rng"]
+    run_loss = 0.0
+
+    def save() -> None:
+        tmp = ckpt.with_name(ckpt.name + ".tmp")
+        torch.save(
+            {
+                "model": net.state_dict(),
+                "optimizer": opt.state_dict(),
+                "step": step,
+                "elapsed_s": elapsed,
+                "rng": rng.bit_generator.state,
+            },
+            tmp,
+        )
+        os.replace(tmp, ckpt)
+        meta = dict(first_meta)
+        meta.update(
+            {
+                "rho_stage_steps": step,
+                "rho_stage_minutes": elapsed / 60.0,
+                "rho_stage_budget_minutes": float(minutes),
+                "rho_stage_samples": step * config.batch_size,
+                "rho_stage_learning_rate": learning_rate,
+                "rho_stage_final_loss": run_loss,
+                "rho_stage_machine": _machine(),
+            }
+        )
+        save_refine_weights(out, net, meta=meta)
+
+    bar = tqdm(
+        total=int(budget_s),
+        initial=int(min(elapsed, budget_s)),
+        unit="s",
+        desc="train-flow rho",
+        disable=not progress,
+        mininterval=2.0,
+    )
+    last_save = time.perf_counter()
+    while elapsed < budget_s:
+        t0 = time.perf_counter()
+        batch = make_batch(data, rng, config)
+        cos = 0.5 * (1.0 + np.cos(np.pi * min(1.0, elapsed / budget_s)))
+        for g in opt.param_groups:
+            g["lr"] = learning_rate * (config.min_lr_fraction + (1 - config.min_lr_fraction) * cos)
+        flow_up, rho_up, x, target, weight = rho_head_batch(net, batch, network)
+        rho = net.full_rho(flow_up, rho_up, x)
+        loss = refine_loss(flow_up, rho, target, weight, network)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        step += 1
+        elapsed += time.perf_counter() - t0
+        lv = float(loss.detach())
+        run_loss = 0.98 * run_loss + 0.02 * lv if step > 1 else lv
+        bar.update(int(min(elapsed, budget_s)) - bar.n)
+        bar.set_postfix(step=step, loss=f"{run_loss:.4f}", refresh=False)
         if time.perf_counter() - last_save > config.checkpoint_every_s:
             save()
             last_save = time.perf_counter()
