@@ -11,6 +11,9 @@ rule), looks up in the simulator's ground truth of every nudge which of the pair
 
 A pair of which one object never moved alone can only be told apart by a difference in
 their common motion; a pair never moved apart at all cannot be told apart by motion.
+It also prints the nudge whose hypothesis first put the pair in one segment (by its
+reason; ``final`` when only the final completion and snap did), and how many nudges
+after that moved one of the pair alone and how many of those split it again.
 Ground truth is read here, in the evaluation layer, only to explain the failures.
 
     python benchmarks/anatomy_merged.py --objects ycb --seeds 0-29 \
@@ -29,6 +32,16 @@ import numpy as np
 from _tuning import map_trials, parse_seeds, trial_arguments, without
 
 
+def _shared(h: Any, g: Any, a: int, b: int) -> bool:
+    """Whether one segment of ``h`` covers >= 30 % of both objects ``a`` and ``b`` of ``g``."""
+    na, nb = max(int((g == a).sum()), 1), max(int((g == b).sum()), 1)
+    for s in np.unique(h[h > 0]):
+        seg = h == s
+        if (seg & (g == a)).sum() >= 0.3 * na and (seg & (g == b)).sum() >= 0.3 * nb:
+            return True
+    return False
+
+
 def _one(job: tuple[str, int, str | None, tuple[str, ...], float, float]) -> list[dict[str, Any]]:
     objects, seed, ycb_dir, off, stack_xy, stack_dz = job
     os.environ.setdefault("MUJOCO_GL", "egl")
@@ -43,6 +56,11 @@ def _one(job: tuple[str, int, str | None, tuple[str, ...], float, float]) -> lis
     poses = o.oracle.object_poses(o.initial_frame.index)
     centre = {i + 1: poses[i][:3, 3] for i in range(len(poses))}
     lab, gt = o.result.labels, o.gt_labels
+    # each step's hypothesis and the simulator's labels of its frame
+    steps = [
+        (h, o.oracle.labels(f.index), r.reason)
+        for h, f, r in zip(o.result.hypotheses, o.result.frames, o.result.steps, strict=True)
+    ]
     rows = []
     for s in np.unique(lab[lab > 0]):
         seg = lab == s
@@ -54,8 +72,18 @@ def _one(job: tuple[str, int, str | None, tuple[str, ...], float, float]) -> lis
         for i, a in enumerate(inside):
             for b in inside[i + 1 :]:
                 d = centre[a] - centre[b]
+                joint = [_shared(h, g, a, b) for h, g, _ in steps]
+                first = next((i for i, j in enumerate(joint) if j), None)
+                alone = [
+                    i
+                    for i, m in enumerate(moved)
+                    if first is not None and i > first and (a in m) != (b in m)
+                ]
                 rows.append(
                     {
+                        "joined_by": "final" if first is None else steps[first][2],
+                        "alone_after": len(alone),
+                        "split_after": sum(not joint[i] for i in alone),
                         "seed": seed,
                         "a": a,
                         "b": b,
@@ -79,16 +107,24 @@ def main() -> None:
         for s in parse_seeds(args.seeds)
     ]
     rows = [r for trial in map_trials(_one, jobs, args.workers) for r in trial]
-    print("seed  a  b  both only_a only_b stacked")
+    print("seed  a  b  both only_a only_b stacked joined_by            alone_after split_after")
     for r in rows:
         print(
             f"{r['seed']:4d} {r['a']:2d} {r['b']:2d} {r['both']:5d} {r['only_a']:6d} "
-            f"{r['only_b']:6d} {'yes' if r['stacked'] else 'no'}"
+            f"{r['only_b']:6d} {'yes' if r['stacked'] else 'no':7s} {r['joined_by']:20s} "
+            f"{r['alone_after']:11d} {r['split_after']:11d}"
         )
     n = len(rows)
     never = sum(r["only_a"] == 0 and r["only_b"] == 0 for r in rows)
     one_never = sum((r["only_a"] == 0) != (r["only_b"] == 0) for r in rows)
     stacked = sum(r["stacked"] for r in rows)
+    by: dict[str, int] = {}
+    for r in rows:
+        by[r["joined_by"]] = by.get(r["joined_by"], 0) + 1
+    print("first joined by (a step's reason; final: only the final completion and snap):", by)
+    alone = sum(r["alone_after"] for r in rows)
+    split = sum(r["split_after"] for r in rows)
+    print(f"after the join, {alone} nudges moved one of a pair alone; {split} of them split it")
     print(
         f"{n} merged pairs: {never} never moved apart, {one_never} with one object never "
         f"moved without the other, {n - never - one_never} moved apart both ways; "
