@@ -117,32 +117,55 @@ def test_full_resolution_rho_reads_its_evidence_pixel_by_pixel() -> None:
     net = build_refine_network(RefineConfig(channels=(4, 4, 4), full_rho=True), seed=0)
     x = torch.randn(1, 8, 32, 48)
     x[:, 7] = (x[:, 7] > 1.0).float()  # the out-of-view flag is 0 or 1
+    half = torch.randn(1, 2, 16, 24)
     with torch.no_grad():
-        flow, rho = net.full(net(x, torch.randn(1, 2, 16, 24)))
-        feats = net.rho_features(flow, rho, x)
-        full = net.full_rho(flow, rho, x)
-        err = net.full_error(flow, rho, x)
-    assert feats.shape == (1, 12, 32, 48) and full.shape == rho.shape == err.shape
+        out = net(x, half)
+        feats = net.rho_features(out, half, x)
+        full = net.full_rho(out, half, x)
+        err = net.full_error(out, half, x)
+    assert feats.shape == (1, 12, 16, 24) and full.shape == err.shape == (1, 2, 32, 48)
     assert float(feats.min()) >= 0.0
-    assert torch.allclose(feats[:, 2:4], (x[:, 5:7] * net.config.loop_scale).abs())
-    assert torch.allclose(feats[:, 4:6], (flow - x[:, 3:5] * 16.0).abs())
-    assert torch.equal(feats[:, 6], feats[:, 7]) and torch.equal(feats[:, 6], x[0, 2].abs()[None])
+    loop = (x[:, 5:7] * net.config.loop_scale).abs()
+    assert torch.allclose(feats[:, 2:4], torch.nn.functional.max_pool2d(loop, 2))
+    assert torch.allclose(feats[:, 4:6], (out[:, :2] - half).abs())
+    assert torch.equal(feats[:, 6], feats[:, 7])
     # softplus(rho)^2 is the predicted L1 error, the head's output
     predicted = torch.nn.functional.softplus(full) ** 2
     assert torch.allclose(predicted, err, rtol=1e-3, atol=1e-6)
-    # the head works pixel by pixel: evidence changed at one pixel changes rho there only
+    # one failing pixel raises rho around it only (its 2 x 2 block, then the upsampling)
     x2 = x.clone()
-    x2[0, 5, 10, 20] += 5.0
+    x2[0, 5, 20, 30] += 5.0
     with torch.no_grad():
-        diff = (net.full_error(flow, rho, x2) - err).abs()
-    assert float(diff[0, 0, 10, 20]) > 0.0
-    diff[0, 0, 10, 20] = 0.0
-    assert float(diff.max()) == 0.0
-    # Without full_rho there is no head and rho passes through.
+        diff = (net.full_error(out, half, x2) - err).abs()[0, 0]
+    assert float(diff[20, 30]) > 0.0
+    far = torch.ones_like(diff, dtype=torch.bool)
+    far[17:23, 27:33] = False
+    assert float(diff[far].max()) == 0.0
+    # Without full_rho there is no head and rho is the upsampled one.
     plain = build_refine_network(TINY, seed=0)
-    assert plain.rho_head is None and plain.full_rho(flow, rho, x) is rho
+    with torch.no_grad():
+        out = plain(x, half)
+    assert plain.rho_head is None
+    assert torch.equal(plain.full_rho(out, half, x), plain.full(out)[1])
     with pytest.raises(ValueError, match="full_rho"):
-        plain.full_error(flow, rho, x)
+        plain.full_error(out, half, x)
+
+
+def test_a_flow_with_the_full_resolution_rho_keeps_the_flow(tmp_path: Path) -> None:
+    import dataclasses
+
+    plain = build_refine_network(TINY, seed=0)
+    full = build_refine_network(dataclasses.replace(TINY, full_rho=True), seed=1)
+    full.load_state_dict(plain.state_dict(), strict=False)
+    a = LearnedFlow(save_refine_weights(tmp_path / "a.pt", plain))
+    b = LearnedFlow(save_refine_weights(tmp_path / "b.pt", full))
+    ref = texture(3, (60, 90))
+    mov = translated(ref, 1.5, -0.5)
+    ra, rb = a.estimate_images(ref, mov), b.estimate_images(ref, mov)
+    np.testing.assert_allclose(ra.flow, rb.flow, atol=1e-5)  # the same network, same flow
+    assert rb.uncertainty.shape == ref.shape and np.isfinite(rb.uncertainty).all()
+    assert float(rb.uncertainty.min()) > 0.0
+    assert not np.allclose(ra.uncertainty, rb.uncertainty)
 
 
 def test_head_blends_dis_flow_of_the_chosen_neighbour() -> None:
@@ -235,6 +258,8 @@ def test_shipped_weights_load_offline_and_are_small(shipped: LearnedFlow) -> Non
     assert isinstance(shipped, FlowEstimator) and shipped.name == "learned"
     assert REFINE_WEIGHTS.stat().st_size < 10 * 2**20
     assert shipped.meta.get("steps", 0) > 0 and shipped.meta.get("model") == "learned"
+    # both stages of the recipe: the network, then its full-resolution rho
+    assert shipped.config.full_rho and shipped.meta.get("rho_stage_steps", 0) > 0
     assert isinstance(make_flow_estimator("learned"), LearnedFlow)
     # no network access is needed: a fresh interpreter with sockets disabled loads them
     code = (

@@ -346,11 +346,12 @@ class LearnedFlow(ImageFlowEstimator):
             out = self.net(xt, torch.from_numpy(half).permute(2, 0, 1)[None])
             if self.config.full_rho:
                 net: Any = self.net
-                flow_up, rho_up = net.full(out)
-                unc = net.full_error(flow_up, rho_up, xt).sum(1)[0, :h, :w].numpy()
-                flow = flow_up[0].permute(1, 2, 0)[:h, :w].contiguous().numpy()
+                ht = torch.from_numpy(half).permute(2, 0, 1)[None]
+                unc = net.full_error(out, ht, xt).sum(1)[0, :h, :w].numpy()
+                flow_np = out[0, :2].permute(1, 2, 0).contiguous().numpy()
+                up_flow = cv2.resize(flow_np, (w + pw, h + ph), interpolation=cv2.INTER_LINEAR)
                 return FlowResult(
-                    flow=np.ascontiguousarray(flow, dtype=np.float32),
+                    flow=np.ascontiguousarray(up_flow[:h, :w], dtype=np.float32),
                     uncertainty=np.ascontiguousarray(unc, dtype=np.float32),
                 )
             out = out[0]

@@ -119,40 +119,45 @@ class RefineNet(nn.Module):  # type: ignore[misc]
         refined = mixed + out[:, k : k + 2] * self.config.correction_scale
         return torch.cat([refined, out[:, k + 2 :]], 1)
 
-    def full_rho(self, flow: torch.Tensor, rho: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-        """The full-resolution rho logits (B, 2, H, W) from :meth:`full`'s refined flow
-        and rho and the network's inputs ``x`` (B, 8, H, W); without
-        ``config.full_rho``, ``rho`` itself.
+    def full_rho(self, out: torch.Tensor, half: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """The full-resolution rho logits (B, 2, H, W) from the network's output ``out``
+        (B, 4, H/2, W/2), the DIS flow at stride 2 it was given (``half``) and its
+        inputs ``x`` (B, 8, H, W); without ``config.full_rho``, the upsampled rho of
+        :meth:`full`.
 
-        Per pixel and flow channel, a small MLP (``rho_head``) maps the log of the
-        evidence of :meth:`rho_features` to the expected absolute error ``E`` (what
-        ``softplus(rho)**2`` predicts, Eq. 7: a softplus keeps it positive), turned back
-        into a logit, ``softplus^-1(sqrt(E))``. It is trained with Eq. (7) after the rest
-        of the network (:func:`nudgeseg.train.train_flow.train_rho_head`).
+        Per stride-2 pixel and flow channel, a small MLP (``rho_head``) maps the log of
+        the evidence of :meth:`rho_features` to the expected absolute error ``E`` (what
+        ``softplus(rho)**2`` predicts, Eq. 7; a softplus keeps it positive). ``E`` is
+        upsampled bilinearly and turned back into a logit, ``softplus^-1(sqrt(E))``. It
+        is trained with Eq. (7) after the rest of the network
+        (:func:`nudgeseg.train.train_flow.train_rho_head`).
         """
         if self.rho_head is None:
-            return rho
-        return torch.log(torch.expm1(self.full_error(flow, rho, x).sqrt()))
+            return self.full(out)[1]
+        return torch.log(torch.expm1(self.full_error(out, half, x).sqrt()))
 
-    def full_error(self, flow: torch.Tensor, rho: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    def full_error(self, out: torch.Tensor, half: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
         """``E`` of :meth:`full_rho` (B, 2, H, W), pixels: ``softplus(full_rho)**2``
         without the round trip through the logit (what inference hands on)."""
         if self.rho_head is None:
             raise ValueError("full_error needs a network built with RefineConfig(full_rho=True)")
-        f = torch.log1p(self.rho_features(flow, rho, x))
+        f = torch.log1p(self.rho_features(out, half, x))
         b, _, h, w = f.shape
-        # (B, C*F, H, W) -> (B, C, H, W, F): the head runs on the last axis
+        # (B, C*F, h, w) -> (B, C, h, w, F): the head runs on the last axis
         per = f.view(b, RHO_FEATURES, 2, h, w).permute(0, 2, 3, 4, 1)
-        return fn.softplus(self.rho_head(per)[..., 0]) + RHO_FLOOR
+        err = fn.softplus(self.rho_head(per)[..., 0]) + RHO_FLOOR
+        return fn.interpolate(err, scale_factor=2.0, mode="bilinear", align_corners=False)
 
-    def rho_features(self, flow: torch.Tensor, rho: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-        """Per-pixel evidence for the full-resolution rho, (B, 2 * RHO_FEATURES, H, W),
-        each non-negative, two channels (x, y) per piece of evidence:
+    def rho_features(self, out: torch.Tensor, half: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """Evidence for the full-resolution rho at stride 2, (B, 2 * RHO_FEATURES, H/2,
+        W/2), each non-negative, two channels (x, y) per piece of evidence. The
+        full-resolution ones are max-pooled over 2 x 2 pixels, so that one failing
+        pixel still counts:
 
-        - softplus(rho)**2, the network's predicted error, upsampled, px;
+        - softplus(rho)**2, the network's predicted error, px;
         - |loop|, DIS's forward-backward loop as the input holds it, px: sharp at the
           pixel whose flow fails its round trip;
-        - |refined - DIS|, where the network moved the flow, px;
+        - |refined - DIS|, where the network moved the flow (both at stride 2), px;
         - |residual|, the brightness-constancy residual of DIS's warp (normalised grey);
         - the out-of-view flag;
         - the reference frame's gradient, |dI/du| + |dI/dv| (normalised grey): texture.
@@ -160,17 +165,15 @@ class RefineNet(nn.Module):  # type: ignore[misc]
         The last three are the same in both channels.
         """
         c = self.config
-        loop = x[:, 5:7] * c.loop_scale
-        dis = x[:, 3:5] * c.flow_scale
         ref = x[:, 0:1]
         grad = torch.zeros_like(ref)
         grad[..., :, 1:-1] += (ref[..., :, 2:] - ref[..., :, :-2]).abs()
         grad[..., 1:-1, :] += (ref[..., 2:, :] - ref[..., :-2, :]).abs()
-        both = [x[:, 2:3].abs(), x[:, 7:8], grad]
+        full = torch.cat([(x[:, 5:7] * c.loop_scale).abs(), x[:, 2:3].abs(), x[:, 7:8], grad], 1)
+        pooled = fn.max_pool2d(full, 2)
+        both = [pooled[:, k : k + 1].expand(-1, 2, -1, -1) for k in (2, 3, 4)]
         return torch.cat(
-            [fn.softplus(rho) ** 2, loop.abs(), (flow - dis).abs()]
-            + [t.expand(-1, 2, -1, -1) for t in both],
-            1,
+            [fn.softplus(out[:, 2:4]) ** 2, pooled[:, 0:2], (out[:, :2] - half).abs()] + both, 1
         )
 
     @staticmethod

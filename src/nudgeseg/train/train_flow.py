@@ -536,8 +536,9 @@ def train_flow(
 
 
 def rho_head_batch(net: Any, batch: Batch, network: RefineConfig) -> tuple[Any, ...]:
-    """The inputs of the rho head's loss for a batch: (refined flow, upsampled rho,
-    network inputs, target flow, loss weight), with no gradient through the network."""
+    """The inputs of the rho head's loss for a batch: (the network's stride-2 output,
+    the DIS flow at stride 2, the network inputs, the target flow, the loss weight),
+    with no gradient through the network."""
     import torch
 
     xs, halves = [], []
@@ -550,10 +551,10 @@ def rho_head_batch(net: Any, batch: Batch, network: RefineConfig) -> tuple[Any, 
     x = torch.from_numpy(np.stack(xs))
     half = torch.from_numpy(np.stack(halves)).permute(0, 3, 1, 2).contiguous()
     with torch.no_grad():
-        flow_up, rho_up = net.full(net(x, half))
+        out = net(x, half)
     target = torch.from_numpy(batch.flow).permute(0, 3, 1, 2).contiguous()
     weight = torch.from_numpy(batch.weight)[:, None]
-    return flow_up, rho_up, x, target, weight
+    return out, half, x, target, weight
 
 
 def train_rho_head(
@@ -665,9 +666,9 @@ def train_rho_head(
         cos = 0.5 * (1.0 + np.cos(np.pi * min(1.0, elapsed / budget_s)))
         for g in opt.param_groups:
             g["lr"] = learning_rate * (config.min_lr_fraction + (1 - config.min_lr_fraction) * cos)
-        flow_up, rho_up, x, target, weight = rho_head_batch(net, batch, network)
-        rho = net.full_rho(flow_up, rho_up, x)
-        loss = refine_loss(flow_up, rho, target, weight, network)
+        stride2, half, x, target, weight = rho_head_batch(net, batch, network)
+        rho = net.full_rho(stride2, half, x)
+        loss = refine_loss(net.full(stride2)[0], rho, target, weight, network)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
