@@ -306,6 +306,24 @@ class _PWCTrainer:
         return loss, epe
 
 
+def refine_batch_inputs(batch: Batch, network: RefineConfig) -> tuple[Any, Any]:
+    """The learned flow's inputs for a batch, DIS run on every augmented sample as at
+    inference: (B, 8, H, W) :func:`refine_inputs` and (B, 2, H/2, W/2) DIS flows at
+    stride 2 (:func:`half_flow`), as tensors."""
+    import torch
+
+    xs, halves = [], []
+    for a, b in zip(batch.image0, batch.image1, strict=True):
+        a8 = np.clip(np.rint(a), 0, 255).astype(np.uint8)
+        b8 = np.clip(np.rint(b), 0, 255).astype(np.uint8)
+        fwd, bwd = dis_flows(a8, b8, network)
+        xs.append(refine_inputs(a8, b8, fwd, bwd, network))
+        halves.append(half_flow(fwd))
+    x = torch.from_numpy(np.stack(xs))
+    half = torch.from_numpy(np.stack(halves)).permute(0, 3, 1, 2).contiguous()
+    return x, half
+
+
 class _RefineTrainer:
     """Loss of the learned DIS refinement: L1 (Eq. 6, one level), then Eq. (7).
 
@@ -325,15 +343,7 @@ class _RefineTrainer:
     def loss(self, net: Any, batch: Batch, l1: bool) -> tuple[Any, float]:
         import torch
 
-        xs, halves = [], []
-        for a, b in zip(batch.image0, batch.image1, strict=True):
-            a8 = np.clip(np.rint(a), 0, 255).astype(np.uint8)
-            b8 = np.clip(np.rint(b), 0, 255).astype(np.uint8)
-            fwd, bwd = dis_flows(a8, b8, self.network)
-            xs.append(refine_inputs(a8, b8, fwd, bwd, self.network))
-            halves.append(half_flow(fwd))
-        x = torch.from_numpy(np.stack(xs))
-        half = torch.from_numpy(np.stack(halves)).permute(0, 3, 1, 2).contiguous()
+        x, half = refine_batch_inputs(batch, self.network)
         flow = torch.from_numpy(batch.flow).permute(0, 3, 1, 2).contiguous()
         weight = torch.from_numpy(batch.weight)[:, None]
         valid = torch.from_numpy(batch.valid)[:, None]
@@ -541,15 +551,7 @@ def rho_head_batch(net: Any, batch: Batch, network: RefineConfig) -> tuple[Any, 
     with no gradient through the network."""
     import torch
 
-    xs, halves = [], []
-    for a, b in zip(batch.image0, batch.image1, strict=True):
-        a8 = np.clip(np.rint(a), 0, 255).astype(np.uint8)
-        b8 = np.clip(np.rint(b), 0, 255).astype(np.uint8)
-        fwd, bwd = dis_flows(a8, b8, network)
-        xs.append(refine_inputs(a8, b8, fwd, bwd, network))
-        halves.append(half_flow(fwd))
-    x = torch.from_numpy(np.stack(xs))
-    half = torch.from_numpy(np.stack(halves)).permute(0, 3, 1, 2).contiguous()
+    x, half = refine_batch_inputs(batch, network)
     with torch.no_grad():
         out = net(x, half)
     target = torch.from_numpy(batch.flow).permute(0, 3, 1, 2).contiguous()
