@@ -218,13 +218,16 @@ def test_make_batch_keeps_hidden_pixels_only_when_asked() -> None:
         assert kept.any() == (hidden_weight > 0) or np.abs(b.flow).max() == 0
 
 
+# A learned flow small enough to train in seconds, and its training settings.
+SMALL_LEARNED = RefineConfig(channels=(4, 4, 4))
+LEARNED_CFG = FlowTrainConfig(
+    batch_size=2, crop=(64, 64), warmup_steps=1, checkpoint_every_s=1e9, hidden_weight=1.0
+)
+
+
 @pytest.mark.slow
 def test_rho_head_trains_alone_on_a_learned_flow_and_resumes(tmp_path: Path) -> None:
-    data = synthetic_arrays()
-    small = RefineConfig(channels=(4, 4, 4))
-    cfg = FlowTrainConfig(
-        batch_size=2, crop=(64, 64), warmup_steps=1, checkpoint_every_s=1e9, hidden_weight=1.0
-    )
+    data, small, cfg = synthetic_arrays(), SMALL_LEARNED, LEARNED_CFG
     first = tmp_path / "first.pt"
     train_flow(first, 0.01, config=cfg, network=small, data=data, progress=False)
     out = tmp_path / "rho.pt"
@@ -249,11 +252,7 @@ def test_rho_head_trains_alone_on_a_learned_flow_and_resumes(tmp_path: Path) -> 
 
 @pytest.mark.slow
 def test_train_learned_flow_writes_loadable_weights_and_resumes(tmp_path: Path) -> None:
-    data = synthetic_arrays()
-    small = RefineConfig(channels=(4, 4, 4))
-    cfg = FlowTrainConfig(
-        batch_size=2, crop=(64, 64), warmup_steps=1, checkpoint_every_s=1e9, hidden_weight=1.0
-    )
+    data, small, cfg = synthetic_arrays(), SMALL_LEARNED, LEARNED_CFG
     out = tmp_path / "learned.pt"
     train_flow(out, 0.02, config=cfg, network=small, data=data, progress=False)
     net, meta = load_refine_weights(out)

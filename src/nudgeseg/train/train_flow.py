@@ -378,6 +378,31 @@ def _lr(step: int, progress: float, c: FlowTrainConfig) -> float:
     return float(c.learning_rate * warm * (c.min_lr_fraction + (1 - c.min_lr_fraction) * cos))
 
 
+def _training_data(config: FlowTrainConfig, data: PairArrays | None, progress: bool) -> PairArrays:
+    """``data``, or the simulator cache of ``config`` (rendered first where it is short)."""
+    if data is not None:
+        return data
+    cache = Path(config.cache_dir)
+    build_cache(
+        cache, config.n_pairs, seed_base=TRAIN_SEED_BASE, config=SimPairConfig(), progress=progress
+    )
+    return load_cache(cache, limit=config.n_pairs)
+
+
+def _budget_bar(budget_s: float, elapsed: float, desc: str, progress: bool) -> Any:
+    """A tqdm bar over the seconds of a time budget, starting at ``elapsed``."""
+    from tqdm import tqdm
+
+    return tqdm(
+        total=int(budget_s),
+        initial=int(min(elapsed, budget_s)),
+        unit="s",
+        desc=desc,
+        disable=not progress,
+        mininterval=2.0,
+    )
+
+
 def _machine() -> str:
     return f"{platform.machine()} CPU, {os.cpu_count()} cores"
 
@@ -413,7 +438,6 @@ def train_flow(
     ``out``.
     """
     import torch
-    from tqdm import tqdm
 
     if not minutes > 0:
         raise ValueError(f"minutes must be > 0, got {minutes}")
@@ -424,16 +448,7 @@ def train_flow(
         raise ValueError(f"the folder of the weights file {out} does not exist")
     torch.set_num_threads(config.threads)
     budget_s = 60.0 * float(minutes)
-    if data is None:
-        cache = Path(config.cache_dir)
-        build_cache(
-            cache,
-            config.n_pairs,
-            seed_base=TRAIN_SEED_BASE,
-            config=SimPairConfig(),
-            progress=progress,
-        )
-        data = load_cache(cache, limit=config.n_pairs)
+    data = _training_data(config, data, progress)
     rng = np.random.default_rng(seed)
     torch_seed = int(rng.integers(2**31))
     net = trainer.build(torch_seed)
@@ -501,14 +516,7 @@ def train_flow(
         trainer.save(out, net, meta())
 
     net.train()
-    bar = tqdm(
-        total=int(budget_s),
-        initial=int(min(elapsed, budget_s)),
-        unit="s",
-        desc="train-flow",
-        disable=not progress,
-        mininterval=2.0,
-    )
+    bar = _budget_bar(budget_s, elapsed, "train-flow", progress)
     last_save = time.perf_counter()
     run_loss, run_epe = 0.0, 0.0
     while elapsed < budget_s:
@@ -559,6 +567,25 @@ def rho_head_batch(net: Any, batch: Batch, network: RefineConfig) -> tuple[Any, 
     return out, half, x, target, weight
 
 
+def _with_rho_head(weights: str | Path, seed: int) -> tuple[Any, dict[str, Any]]:
+    """The learned flow of ``weights`` with a fresh rho head (``full_rho``), every
+    weight but the head's frozen, in eval mode; and the file's meta."""
+    from nudgeseg.perception.refine import load_refine_weights
+
+    first, first_meta = load_refine_weights(weights)
+    first_config = getattr(first, "config", None)
+    assert isinstance(first_config, RefineConfig)
+    net: Any = build_refine_network(dataclasses.replace(first_config, full_rho=True), seed=seed)
+    state = {k: v for k, v in first.state_dict().items() if not k.startswith("rho_head.")}
+    missing, unexpected = net.load_state_dict(state, strict=False)
+    if unexpected or any(not k.startswith("rho_head.") for k in missing):
+        raise ValueError(f"{weights} does not fit the learned flow: {missing} {unexpected}")
+    for name, p in net.named_parameters():
+        p.requires_grad_(name.startswith("rho_head."))
+    net.eval()  # no batch statistics anywhere; the frozen part stays as trained
+    return net, first_meta
+
+
 def train_rho_head(
     weights: str | Path,
     out: str | Path,
@@ -584,36 +611,22 @@ def train_rho_head(
     checkpoint. Returns ``out``.
     """
     import torch
-    from tqdm import tqdm
-
-    from nudgeseg.perception.refine import load_refine_weights
 
     if not minutes > 0:
         raise ValueError(f"minutes must be > 0, got {minutes}")
     base_cfg, _ = recipe("learned")
     config = base_cfg if config is None else config
-    first, first_meta = load_refine_weights(weights)
-    first_config = getattr(first, "config", None)
-    assert isinstance(first_config, RefineConfig)
-    network = dataclasses.replace(first_config, full_rho=True)
-    net: Any = build_refine_network(network, seed=seed)
-    state = {k: v for k, v in first.state_dict().items() if not k.startswith("rho_head.")}
-    missing, unexpected = net.load_state_dict(state, strict=False)
-    if unexpected or any(not k.startswith("rho_head.") for k in missing):
-        raise ValueError(f"{weights} does not fit the learned flow: {missing} {unexpected}")
-    for name, p in net.named_parameters():
-        p.requires_grad_(name.startswith("rho_head."))
-    net.eval()  # no batch statistics anywhere; the frozen part stays as trained
+    net, first_meta = _with_rho_head(weights, seed)
+    network = net.config
     head = [p for p in net.parameters() if p.requires_grad]
     opt = torch.optim.Adam(head, lr=learning_rate)
     torch.set_num_threads(config.threads)
     out = Path(out)
     if out.parent and not out.parent.exists():
         raise ValueError(f"the folder of the weights file {out} does not exist")
-    if data is None:
-        cache = Path(config.cache_dir)
-        build_cache(cache, config.n_pairs, seed_base=TRAIN_SEED_BASE, progress=progress)
-        data = load_cache(cache, limit=config.n_pairs)
+    data = _training_data(config, data, progress)
+    # the rho stage's schedule: train_flow's cosine over the time budget, no warm-up
+    schedule = dataclasses.replace(config, learning_rate=learning_rate, warmup_steps=0)
     rng = np.random.default_rng(seed)
     budget_s = 60.0 * float(minutes)
     step, elapsed = 0, 0.0
@@ -653,21 +666,13 @@ def train_rho_head(
         )
         save_refine_weights(out, net, meta=meta)
 
-    bar = tqdm(
-        total=int(budget_s),
-        initial=int(min(elapsed, budget_s)),
-        unit="s",
-        desc="train-flow rho",
-        disable=not progress,
-        mininterval=2.0,
-    )
+    bar = _budget_bar(budget_s, elapsed, "train-flow rho", progress)
     last_save = time.perf_counter()
     while elapsed < budget_s:
         t0 = time.perf_counter()
         batch = make_batch(data, rng, config)
-        cos = 0.5 * (1.0 + np.cos(np.pi * min(1.0, elapsed / budget_s)))
         for g in opt.param_groups:
-            g["lr"] = learning_rate * (config.min_lr_fraction + (1 - config.min_lr_fraction) * cos)
+            g["lr"] = _lr(step, elapsed / budget_s, schedule)
         stride2, half, x, target, weight = rho_head_batch(net, batch, network)
         rho = net.full_rho(stride2, half, x)
         loss = refine_loss(net.full(stride2)[0], rho, target, weight, network)
