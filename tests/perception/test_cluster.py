@@ -307,6 +307,31 @@ def test_refine_segments_grows_a_shrunken_segment_to_the_object() -> None:
     assert iou(refined > 0, truth) > 0.9
 
 
+def test_refinement_keeps_a_face_that_moved_differently_from_the_rest() -> None:
+    # A body whose lower quarter moved 3 px less than the rest (a rock tilting under the
+    # tool): the first affine motion explains only the rest; the second motion, fitted
+    # to what the first leaves out, keeps the face in the segment.
+    rng = np.random.default_rng(4)
+    bg, obj = texture(rng, (H, W), 1.5), texture(rng, (H, W), 1.5)
+    body = disc((W / 2, H / 2), 45)
+    face = body & (np.arange(H)[:, None] > H / 2 + 22)
+    rest = body & ~face
+    a = np.where(body, obj, bg)
+    b = bg.copy()
+    flow = np.zeros((H, W, 2), np.float32)
+    for part, (dx, dy) in ((rest, (8, 3)), (face, (5, 3))):
+        moved = np.roll(part, (dy, dx), axis=(0, 1))
+        b[moved] = np.roll(obj, (dy, dx), axis=(0, 1))[moved]
+        flow[part] = (dx, dy)
+    labels = body.astype(np.uint16)
+    one = refine_segments(a, b, flow, labels, config=ClusterConfig(refine_second_motion=False))
+    two = refine_segments(a, b, flow, labels)
+    assert (one[face] > 0).mean() < 0.5  # the single motion cuts the face off
+    assert (two[face] > 0).mean() > 0.9
+    assert iou(two > 0, body) > 0.9
+    assert not two[~cv2.dilate(body.view(np.uint8), np.ones((7, 7), np.uint8)).view(bool)].any()
+
+
 def test_cluster_inputs_are_validated() -> None:
     flow = np.zeros((H, W, 2), np.float32)
     flow[3, 4, 0] = np.nan

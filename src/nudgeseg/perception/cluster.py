@@ -103,6 +103,18 @@ class ClusterConfig:
     fill_holes: bool = True  # fill holes of the motion masks (untextured object interiors)
     refine_band_px: int = 12  # how far refinement may move a segment's edge, pixels (0 = off)
     texture_floor: float = 4.0  # both errors below this = no photometric evidence, grey levels
+    # Not in the paper (``second-motion``): refinement fits a second affine motion to the
+    # samples of a segment that its first motion leaves out, and a pixel of the segment
+    # stays if either motion explains it (see _refine). A rock that rolls or tilts under
+    # the tool moves a face by a few pixels more or less than the rest; the first
+    # motion's 1 px inliers miss it and refinement cut it off the segment. Tuning seeds,
+    # mean IoU / DR75 without -> with: rocks 0-29 0.732 / 68.1 % -> 0.734 / 71.5 %,
+    # 30-69 0.737 / 71.8 % -> 0.741 / 73.5 %; grassmoss 0-29 0.747 / 68.8 % -> 0.748 /
+    # 72.2 %, 30-69 0.763 / 73.5 % -> 0.770 / 76.1 %; ycb 0-29 0.677 / 63.4 % -> 0.692 /
+    # 64.0 %, 30-69 0.646 / 56.8 % -> 0.656 / 58.2 %. Letting the second motion also
+    # claim pixels outside the segment (within refine_band_px) gave rocks 0-29 0.753 but
+    # grassmoss 0.730 and ycb 0.656 (merged 11.4 -> 14.5 %): it reaches onto neighbours.
+    refine_second_motion: bool = True
     # Splitting a cluster that holds several affine motions, see _split_by_affine.
     max_motions: int = 3  # most affine motions one cluster is split into (1 = off)
     affine_inlier_px: float = 1.0  # RANSAC inlier threshold of a cluster's affine motion, px
@@ -929,17 +941,13 @@ def _split_by_affine(
 # --------------------------------------------------------------------------- refinement
 
 
-def _affine_flow_fit(
-    flow: NDArray[np.float32],
-    seg: NDArray[np.bool_],
-    origin: tuple[int, int],
-    step: int,
-    threshold_px: float,
-) -> AffineMotion | None:
-    """Robust affine motion (image coordinates) of a segment's flow, or None.
+def _segment_samples(
+    flow: NDArray[np.float32], seg: NDArray[np.bool_], origin: tuple[int, int], step: int
+) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+    """The points ``(u, v)`` of a segment that its motion is fitted to, and their flow.
 
-    Fitted to every ``step``-th pixel of ``seg`` (a window whose top-left pixel is
-    ``origin``, (row, col)), or to all of them where that gives too few samples.
+    Every ``step``-th pixel of ``seg`` (a window whose top-left pixel is ``origin``,
+    (row, col)), or all of them where that gives too few samples; both (N, 2) float32.
     """
     ys, xs = np.nonzero(seg[::step, ::step])
     if ys.size >= MIN_SAMPLES:
@@ -948,10 +956,29 @@ def _affine_flow_fit(
         ys, xs = np.nonzero(seg)
     ys = ys + origin[0]
     xs = xs + origin[1]
-    src = np.stack([xs, ys], axis=1).astype(np.float32)
-    dst = src + flow[ys, xs]
-    # RANSAC, because the segment's rim carries flow smeared from its surroundings.
-    motion, _ = AffineMotion.fit_ransac(src, dst, threshold_px=threshold_px)
+    return np.stack([xs, ys], axis=1).astype(np.float32), flow[ys, xs]
+
+
+#: The second motion of a segment needs this many times MIN_SAMPLES samples that the
+#: first motion leaves out: a few stray samples on the rim are no face of the body.
+_SECOND_MOTION_FACTOR = 3
+
+
+def _second_motion(
+    src: NDArray[np.float32],
+    flow: NDArray[np.float32],
+    first: AffineMotion,
+    config: ClusterConfig,
+) -> AffineMotion | None:
+    """RANSAC affine motion of the samples ``src`` (flow ``flow``) whose flow the
+    ``first`` motion misses by more than ``affine_inlier_px``; None if too few."""
+    miss = np.linalg.norm(first.flow_at(src.astype(np.float64)) - flow, axis=1)
+    out = miss > config.affine_inlier_px
+    if np.count_nonzero(out) < _SECOND_MOTION_FACTOR * MIN_SAMPLES:
+        return None
+    motion, _ = AffineMotion.fit_ransac(
+        src[out], src[out] + flow[out], threshold_px=config.affine_inlier_px
+    )
     return motion
 
 
@@ -1004,7 +1031,9 @@ def _refine(
     for k, roi in segment_windows(labels, config.refine_band_px):
         seg = labels[roi] == k
         origin = (roi[0].start, roi[1].start)
-        motion = _affine_flow_fit(flow, seg, origin, config.grid_step, config.affine_inlier_px)
+        src, f = _segment_samples(flow, seg, origin, config.grid_step)
+        # RANSAC, because the segment's rim carries flow smeared from its surroundings.
+        motion, _ = AffineMotion.fit_ransac(src, src + f, threshold_px=config.affine_inlier_px)
         if motion is None:
             # Too small to fit a motion: keep clustering's verdict.
             better = seg & (best_err[roi] > 0)
@@ -1015,6 +1044,16 @@ def _refine(
         e_k = _box(err_k, config.patch_radius_px)
         eb = e_bg[roi]
         evidence = _window_evidence(err_bg[roi], err_k, eb, e_k, config)
+        second = _second_motion(src, f, motion, config) if config.refine_second_motion else None
+        if second is not None:
+            # Only on the segment's own pixels: outside them the part the first motion
+            # leaves out is as often a neighbour that the cluster bled onto.
+            err_2, inside_2 = _warp_error(ref, mov, second, roi)
+            e_2 = _box(err_2, config.patch_radius_px)
+            also = _window_evidence(err_bg[roi], err_2, eb, e_2, config) & inside_2 & seg
+            evidence |= also
+            inside |= also
+            e_k = np.where(also & (e_2 < e_k), e_2, e_k)
         untextured = seg & (np.maximum(eb, e_k) < config.texture_floor)
         reach = cv2.dilate(seg.view(np.uint8), reach_kernel).view(bool)
         cand = _open_and_fill((reach & inside & (evidence | untextured)).view(np.uint8), config)
