@@ -309,8 +309,8 @@ def test_refine_segments_grows_a_shrunken_segment_to_the_object() -> None:
 
 def test_refinement_keeps_a_face_that_moved_differently_from_the_rest() -> None:
     # A body whose lower quarter moved 3 px less than the rest (a rock tilting under the
-    # tool): the first affine motion explains only the rest; the second motion, fitted
-    # to what the first leaves out, keeps the face in the segment.
+    # tool): the first affine motion explains only the rest; the second motion (an
+    # option, off by default), fitted to what the first leaves out, keeps the face.
     rng = np.random.default_rng(4)
     bg, obj = texture(rng, (H, W), 1.5), texture(rng, (H, W), 1.5)
     body = disc((W / 2, H / 2), 45)
@@ -325,7 +325,7 @@ def test_refinement_keeps_a_face_that_moved_differently_from_the_rest() -> None:
         flow[part] = (dx, dy)
     labels = body.astype(np.uint16)
     one = refine_segments(a, b, flow, labels, config=ClusterConfig(refine_second_motion=False))
-    two = refine_segments(a, b, flow, labels)
+    two = refine_segments(a, b, flow, labels, config=ClusterConfig(refine_second_motion=True))
     assert (one[face] > 0).mean() < 0.5  # the single motion cuts the face off
     assert (two[face] > 0).mean() > 0.9
     assert iou(two > 0, body) > 0.9

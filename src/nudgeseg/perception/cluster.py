@@ -103,18 +103,18 @@ class ClusterConfig:
     fill_holes: bool = True  # fill holes of the motion masks (untextured object interiors)
     refine_band_px: int = 12  # how far refinement may move a segment's edge, pixels (0 = off)
     texture_floor: float = 4.0  # both errors below this = no photometric evidence, grey levels
-    # Not in the paper (``second-motion``): refinement fits a second affine motion to the
-    # samples of a segment that its first motion leaves out, and a pixel of the segment
-    # stays if either motion explains it (see _refine). A rock that rolls or tilts under
-    # the tool moves a face by a few pixels more or less than the rest; the first
-    # motion's 1 px inliers miss it and refinement cut it off the segment. Tuning seeds,
-    # mean IoU / DR75 without -> with: rocks 0-29 0.732 / 68.1 % -> 0.734 / 71.5 %,
-    # 30-69 0.737 / 71.8 % -> 0.741 / 73.5 %; grassmoss 0-29 0.747 / 68.8 % -> 0.748 /
-    # 72.2 %, 30-69 0.763 / 73.5 % -> 0.770 / 76.1 %; ycb 0-29 0.677 / 63.4 % -> 0.692 /
-    # 64.0 %, 30-69 0.646 / 56.8 % -> 0.656 / 58.2 %. Letting the second motion also
-    # claim pixels outside the segment (within refine_band_px) gave rocks 0-29 0.753 but
-    # grassmoss 0.730 and ycb 0.656 (merged 11.4 -> 14.5 %): it reaches onto neighbours.
-    refine_second_motion: bool = True
+    # Not in the paper, off by default: refinement fits a second affine motion to the
+    # samples of a segment that its first motion misses, and a pixel of the segment stays
+    # if either motion explains it (see _refine). A rock that tilts under the tool moves
+    # a face a few pixels more or less than the rest; the first motion's 1 px inliers miss
+    # it and refinement cuts it off. Tuning seeds, mean IoU without -> with: rocks 0-29
+    # 0.732 -> 0.734 (DR75 68.1 -> 71.5 %), 30-69 0.737 -> 0.741; grassmoss 0-29 0.747 ->
+    # 0.748, 30-69 0.763 -> 0.770; ycb 0-29 0.677 -> 0.692, 30-69 0.646 -> 0.656; but
+    # ycb-attached 0-29 0.714 -> 0.698 (merged 7.9 -> 10.6 %), and on the evaluation
+    # trials ycb and ycb-attached fell by 0.05 (README, "A second motion in the edge
+    # refinement"): within a segment the part the first motion misses is as often a
+    # neighbour the cluster bled onto, which the second motion then keeps.
+    refine_second_motion: bool = False
     # Splitting a cluster that holds several affine motions, see _split_by_affine.
     max_motions: int = 3  # most affine motions one cluster is split into (1 = off)
     affine_inlier_px: float = 1.0  # RANSAC inlier threshold of a cluster's affine motion, px

@@ -344,13 +344,6 @@ ADDITIONS: dict[str, Addition] = _additions(
         "each cluster's affine motion competes with the table's for the pixels at its edge",
     ),
     Addition(
-        "second-motion",
-        "II-B",
-        "cluster.refine_second_motion",
-        False,
-        "a segment's pixels that its affine motion misses may be kept by a second motion",
-    ),
-    Addition(
         "second-pass",
         "II-B",
         "cluster.second_pass_grid_step",
