@@ -407,6 +407,15 @@ def _machine() -> str:
     return f"{platform.machine()} CPU, {os.cpu_count()} cores"
 
 
+def _save_checkpoint(path: Path, state: dict[str, Any]) -> None:
+    """``state`` to ``path`` through a temporary file: a stop mid-write keeps the last."""
+    import torch
+
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
 def train_flow(
     out: str | Path,
     minutes: float,
@@ -496,8 +505,8 @@ def train_flow(
         }
 
     def save() -> None:
-        tmp = ckpt.with_name(ckpt.name + ".tmp")
-        torch.save(
+        _save_checkpoint(
+            ckpt,
             {
                 "model": net.state_dict(),
                 "optimizer": opt.state_dict(),
@@ -510,9 +519,7 @@ def train_flow(
                 "network": network.to_dict(),
                 "config": dataclasses.asdict(config),
             },
-            tmp,
         )
-        os.replace(tmp, ckpt)
         trainer.save(out, net, meta())
 
     net.train()
@@ -640,8 +647,8 @@ def train_rho_head(
     run_loss = 0.0
 
     def save() -> None:
-        tmp = ckpt.with_name(ckpt.name + ".tmp")
-        torch.save(
+        _save_checkpoint(
+            ckpt,
             {
                 "model": net.state_dict(),
                 "optimizer": opt.state_dict(),
@@ -649,9 +656,7 @@ def train_rho_head(
                 "elapsed_s": elapsed,
                 "rng": rng.bit_generator.state,
             },
-            tmp,
         )
-        os.replace(tmp, ckpt)
         meta = dict(first_meta)
         meta.update(
             {
