@@ -407,10 +407,27 @@ def _machine() -> str:
     return f"{platform.machine()} CPU, {os.cpu_count()} cores"
 
 
-def _save_checkpoint(path: Path, state: dict[str, Any]) -> None:
-    """``state`` to ``path`` through a temporary file: a stop mid-write keeps the last."""
+def _save_checkpoint(
+    path: Path,
+    net: Any,
+    opt: Any,
+    step: int,
+    elapsed_s: float,
+    rng: np.random.Generator,
+    **extra: Any,
+) -> None:
+    """A training stage's state (network, optimizer, step, time spent, numpy RNG, and
+    ``extra``) to ``path`` through a temporary file: a stop mid-write keeps the last."""
     import torch
 
+    state = {
+        "model": net.state_dict(),
+        "optimizer": opt.state_dict(),
+        "step": step,
+        "elapsed_s": elapsed_s,
+        "rng": rng.bit_generator.state,
+        **extra,
+    }
     tmp = path.with_name(path.name + ".tmp")
     torch.save(state, tmp)
     os.replace(tmp, path)
@@ -507,18 +524,16 @@ def train_flow(
     def save() -> None:
         _save_checkpoint(
             ckpt,
-            {
-                "model": net.state_dict(),
-                "optimizer": opt.state_dict(),
-                "step": step,
-                "elapsed_s": elapsed,
-                "samples": samples,
-                "history": history,
-                "rng": rng.bit_generator.state,
-                "torch_rng": torch.get_rng_state(),
-                "network": network.to_dict(),
-                "config": dataclasses.asdict(config),
-            },
+            net,
+            opt,
+            step,
+            elapsed,
+            rng,
+            samples=samples,
+            history=history,
+            torch_rng=torch.get_rng_state(),
+            network=network.to_dict(),
+            config=dataclasses.asdict(config),
         )
         trainer.save(out, net, meta())
 
@@ -647,16 +662,7 @@ def train_rho_head(
     run_loss = 0.0
 
     def save() -> None:
-        _save_checkpoint(
-            ckpt,
-            {
-                "model": net.state_dict(),
-                "optimizer": opt.state_dict(),
-                "step": step,
-                "elapsed_s": elapsed,
-                "rng": rng.bit_generator.state,
-            },
-        )
+        _save_checkpoint(ckpt, net, opt, step, elapsed, rng)
         meta = dict(first_meta)
         meta.update(
             {
