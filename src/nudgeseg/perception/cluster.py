@@ -111,7 +111,7 @@ class ClusterConfig:
     # 0.732 -> 0.734 (DR75 68.1 -> 71.5 %), 30-69 0.737 -> 0.741; grassmoss 0-29 0.747 ->
     # 0.748, 30-69 0.763 -> 0.770; ycb 0-29 0.677 -> 0.692, 30-69 0.646 -> 0.656; but
     # ycb-attached 0-29 0.714 -> 0.698 (merged 7.9 -> 10.6 %), and on the evaluation
-    # trials ycb and ycb-attached fell by 0.05 (README, "A second motion in the edge
+    # trials ycb and ycb-attached fell by 0.05 (docs/issue10.md, "A second motion in the edge
     # refinement"): within a segment the part the first motion misses is as often a
     # neighbour the cluster bled onto, which the second motion then keeps.
     refine_second_motion: bool = False
