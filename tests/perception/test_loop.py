@@ -760,3 +760,46 @@ def test_the_motion_hook_gets_every_nudges_segmenter_inputs_and_they_replay_exac
         again = replay.segment(before, after, flow, valid=valid)
         np.testing.assert_array_equal(again.labels, motion.labels)
     assert any(m.labels.any() for *_, m in calls)
+
+
+class _MovingScripted(_Scripted):
+    """:class:`_Scripted` whose clusters moved 3 px to the right (their object motion)."""
+
+    def segment(self, before, after, flow, *, valid=None, roi=None) -> MotionSegmentation:  # type: ignore[no-untyped-def]
+        out = super().segment(before, after, flow, valid=valid, roi=roi)
+        residual = np.zeros_like(flow)
+        residual[out.labels > 0] = (3.0, 0.0)
+        return dataclasses.replace(out, residual_flow=residual)
+
+
+def test_a_confirmed_segment_that_merging_made_is_verified_anyway() -> None:
+    """Two squares are revealed 5 px apart, then grow to touch and move as one body:
+    merging by motion joins them, and the next push moves the joined segment as one,
+    which confirms it. With verify-merged the confirmed, merged segment still gets its
+    verification push; without it, verification skips it."""
+    a, b = _square(80, 110, size=38), _square(80, 153, size=37)
+    b_touching = _square(80, 148, size=42)
+
+    def script(n: int) -> np.ndarray:
+        if n == 1:
+            return lab(a, b)
+        if n == 2:
+            return lab(a, b_touching)
+        return lab(a | b_touching)
+
+    def run(*without: str) -> NudgeSegResult:
+        return run_nudgeseg(
+            FakeRobot(n_blobs=2, seed=0),
+            _ZeroFlow(),
+            config=SCRIPTED.without(*without),
+            segmenter=_MovingScripted(script),
+        )
+
+    on, off = run(), run("verify-merged")
+    assert [len(np.unique(h)) - 1 for h in on.hypotheses[:3]] == [2, 1, 1]
+    verified_on = [s for s in on.steps if s.kind == "verification"]
+    verified_off = [s for s in off.steps if s.kind == "verification"]
+    assert len(verified_on) == len(verified_off) + 1
+    assert verified_on[-1].label == 1 and verified_off == []
+    assert on.termination == off.termination == "verified"
+    assert mean_iou(on.labels, lab(a | b_touching)) > 0.99

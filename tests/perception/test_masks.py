@@ -546,3 +546,16 @@ def test_warp_flow_moves_only_the_given_sources() -> None:
     np.testing.assert_array_equal(valid, _box(10, 20, 13, 23))
     np.testing.assert_array_equal(out[valid], np.tile([3.0, 0.0], (100, 1)))
     assert not out[~valid].any()
+
+
+def test_history_names_the_segments_that_merging_made_and_their_descendants() -> None:
+    def ev(label: int, parents: tuple[int, ...], step: int) -> SegmentEvent:
+        return SegmentEvent(label, "updated" if parents else "created", parents, 0, 100, step)
+
+    history = SegmentHistory()
+    history.add([ev(1, (), 0), ev(2, (), 0), ev(3, (), 0)])
+    history.add([ev(1, (1, 2), 1), ev(2, (3,), 1)])  # 1 and 2 merged into 1
+    assert history.merged() == {1}
+    history.add([ev(1, (2,), 2), ev(2, (1,), 2), ev(3, (1,), 2)])  # renumbered, split
+    assert history.merged() == {2, 3}
+    assert SegmentHistory().merged() == set()

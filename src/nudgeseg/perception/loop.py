@@ -435,6 +435,13 @@ ADDITIONS: dict[str, Addition] = _additions(
         "verification skips confirmed segments and parts of the pile already explained",
     ),
     Addition(
+        "verify-merged",
+        "II-C",
+        "termination.verify_merged",
+        False,
+        "a confirmed segment that merging made (or one of its ancestors) is verified anyway",
+    ),
+    Addition(
         "explore-unexplained",
         "II-C",
         "termination.explore_unexplained",
@@ -1188,6 +1195,9 @@ class _Run:
         if belief is not None and tc.skip_confirmed:
             # A segment a nudge moved as one body since it was revealed passed the test.
             confirmed = belief.confirmed()
+            if tc.verify_merged:
+                merged = self.history.merged()
+                confirmed = frozenset(q for q in confirmed if q not in merged)
             pending = [q for q in pending if q not in confirmed]
         # Per pending segment, the directions of its pushes that touched nothing, and
         # how many pushes it has had.

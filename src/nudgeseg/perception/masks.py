@@ -214,6 +214,22 @@ class SegmentHistory:
         """Events of ``step``, in label order."""
         return [e for e in self.events if e.step == step]
 
+    def merged(self) -> set[int]:
+        """The segments of the latest step with a merge among their ancestors: an event
+        with more than one parent (merging by motion joined segments into it), in that
+        step or, through the parents, in any earlier one."""
+        by_step: dict[int, dict[int, SegmentEvent]] = {}
+        for e in self.events:
+            by_step.setdefault(e.step, {})[e.label] = e
+        merged: dict[int, bool] = {}
+        for step in sorted(by_step):
+            before = merged
+            merged = {
+                label: len(e.parents) > 1 or any(before.get(p, False) for p in e.parents)
+                for label, e in by_step[step].items()
+            }
+        return {k for k, v in merged.items() if v}
+
     def origin(self, step: int, label: int) -> SegmentEvent | None:
         """The event that first created segment ``label`` of ``step`` (following parents).
 

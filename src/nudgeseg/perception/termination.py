@@ -98,6 +98,14 @@ class TerminationConfig:
     # after contact without motion (the belief's retry factor) and comes from another
     # side after a push that touched nothing. 1: one push per segment, as printed.
     verify_attempts: int = 1
+    # Addition (with skip_confirmed): a confirmed segment with a merge among its
+    # ancestors (merging by motion joined two segments into it) is verified all the
+    # same. Merging trusts one nudge in which two neighbours moved as one body; look-alike
+    # neighbours pushed together do, and then move as one again, which confirms the
+    # merged segment. Verification's push from its far rim through its centre is the
+    # paper's test of it. Tuning seeds (IoU, off -> on): grassmoss 0-29 0.747 -> 0.767,
+    # 30-59 0.749 -> 0.776 (+0.8 nudges); rocks, ycb and ycb-attached within +-0.005.
+    verify_merged: bool = True
 
     def __post_init__(self) -> None:
         if self.n_compare < 1:
