@@ -214,13 +214,18 @@ class SegmentHistory:
         """Events of ``step``, in label order."""
         return [e for e in self.events if e.step == step]
 
+    def _by_step(self) -> dict[int, dict[int, SegmentEvent]]:
+        """The events by step, then by label."""
+        by_step: dict[int, dict[int, SegmentEvent]] = {}
+        for e in self.events:
+            by_step.setdefault(e.step, {})[e.label] = e
+        return by_step
+
     def merged(self) -> set[int]:
         """The segments of the latest step with a merge among their ancestors: an event
         with more than one parent (merging by motion joined segments into it), in that
         step or, through the parents, in any earlier one."""
-        by_step: dict[int, dict[int, SegmentEvent]] = {}
-        for e in self.events:
-            by_step.setdefault(e.step, {})[e.label] = e
+        by_step = self._by_step()
         merged: dict[int, bool] = {}
         for step in sorted(by_step):
             before = merged
@@ -236,9 +241,7 @@ class SegmentHistory:
         Follows the first parent back through earlier steps until an event with no
         parent, i.e. the nudge whose motion first revealed the segment.
         """
-        by_step: dict[int, dict[int, SegmentEvent]] = {}
-        for e in self.events:
-            by_step.setdefault(e.step, {})[e.label] = e
+        by_step = self._by_step()
         steps = sorted(s for s in by_step if s <= step)
         current = by_step.get(step, {}).get(label)
         if current is None:
