@@ -261,3 +261,14 @@ def test_trial_anatomy_counts_every_class() -> None:
     assert list(d["objects"]) == list(OBJECT_CLASSES) and sum(d["objects"].values()) == 12
     assert d["nudges"] == {o: int(o == "no_contact") for o in NUDGE_OUTCOMES}
     assert len(d["per_object"]) == 12 and d["per_nudge"][0]["outcome"] == "no_contact"
+
+
+def test_object_kind_pools_procedural_parts_by_stem_and_keeps_folder_names() -> None:
+    from nudgeseg.eval.anatomy import GLUED_KIND, object_kind
+
+    assert object_kind("rock3") == object_kind("rock0") == "rock"
+    assert object_kind("moss12") == "moss"
+    assert object_kind("moss0+moss1") == GLUED_KIND
+    assert object_kind("003_cracker_box+009_gelatin_box") == GLUED_KIND
+    assert object_kind("004_sugar_box") == "004_sugar_box"
+    assert object_kind("rocky2") == "rocky2"  # a user's folder, not a procedural stem

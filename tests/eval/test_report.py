@@ -306,3 +306,39 @@ def test_anatomy_rows_of_flow_noises_come_in_table_iii_order(tmp_path: Path) -> 
         "nudgeseg (noise A10)",
         "nudgeseg (noise A20)",
     ]
+
+
+def test_anatomy_by_object_pools_each_kind_over_the_trials(tmp_path: Path) -> None:
+    def anatomy(objs: list[tuple[str, str, float, str]]) -> dict[str, object]:
+        per = [
+            {"label": i + 1, "name": n, "class": c, "iou": iou, "why": why}
+            for i, (n, c, iou, why) in enumerate(objs)
+        ]
+        counts = {c: sum(o["class"] == c for o in per) for c in OBJECT_CLASSES}
+        return {"objects": counts, "nudges": {}, "per_object": per, "per_nudge": []}
+
+    box, can = "003_cracker_box", "005_tomato_soup_can"
+    t0 = anatomy([(box, "well", 0.9, ""), (can, "merged", 0.2, ""), ("a+b", "partly", 0.6, "")])
+    t1 = anatomy([(box, "partly", 0.6, ""), (can, "toppled_or_lost", 0.0, "not_visible")])
+    noisy = anatomy([(box, "merged", 0.0, "")])
+    rocks = anatomy([("rock0", "well", 0.8, ""), ("rock1", "partly", 0.6, "")])
+    rf = ResultsFile(tmp_path / RESULTS_NAME)
+    rf.append(
+        [
+            _row("ycb", 0, "nudgeseg", 0.6, anatomy=t0),
+            _row("ycb", 1, "nudgeseg", 0.5, anatomy=t1),
+            _row("ycb", 0, "nudgeseg", 0.1, noise="M5", anatomy=noisy),  # left out
+            _row("rocks", 0, "nudgeseg", 0.7, anatomy=rocks),  # one kind: left out
+        ]
+    )
+    md = write_report(tmp_path).markdown.read_text()
+    title = "Failure anatomy by object: ground-truth objects of each kind by class (%)"
+    rows = _section_rows(md, title)
+    assert [r[:5] for r in rows] == [
+        ["YCB", "nudgeseg", box, "2", "0.75"],
+        ["YCB", "nudgeseg", can, "2", "0.20"],  # the hidden one is not scored
+        ["YCB", "nudgeseg", "glued group", "1", "0.60"],
+    ]
+    shares = [dict(zip(OBJECT_CLASSES, map(float, r[5:]), strict=True)) for r in rows]
+    assert shares[0]["well"] == 50.0 and shares[0]["partly"] == 50.0
+    assert shares[1]["merged"] == 50.0 and shares[1]["toppled_or_lost"] == 50.0

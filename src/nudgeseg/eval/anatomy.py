@@ -61,6 +61,7 @@ the first nudge the hypothesis is empty: nothing is finished). First rule that h
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, fields
 from typing import Any
@@ -69,6 +70,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from nudgeseg.eval.metrics import DR_HIGH, DR_LOW, match_segments, unique_inverse
+from nudgeseg.sim.objects import PROCEDURAL_STEMS
 
 __all__ = [
     "NUDGE_OUTCOMES",
@@ -86,6 +88,7 @@ __all__ = [
     "nudge_anatomy",
     "nudge_outcome",
     "object_class",
+    "object_kind",
     "object_motion",
     "pile_members",
 ]
@@ -101,6 +104,27 @@ OBJECT_CLASSES: tuple[str, ...] = (
     "toppled_or_lost",
     "moved_not_segmented",
 )
+#: What :func:`object_kind` calls a glued group.
+GLUED_KIND = "glued group"
+_PROCEDURAL_NAME = re.compile(
+    "(" + "|".join(re.escape(s) for s in sorted(set(PROCEDURAL_STEMS.values()))) + r")\d+"
+)
+
+
+def object_kind(name: str) -> str:
+    """The kind of object an instance name stands for, to pool objects across scenes.
+
+    A glued group (``"a+b"``) is :data:`GLUED_KIND`; a procedural part (``"rock3"``,
+    ``"moss0"``: the number is its place in the scene) is its stem (``"rock"``); an
+    object read from a folder keeps its name (``"004_sugar_box"``), which is the same
+    object in every scene.
+    """
+    if "+" in name:
+        return GLUED_KIND
+    m = _PROCEDURAL_NAME.fullmatch(name)
+    return m.group(1) if m else name
+
+
 #: Nudge outcomes, in the order reports show them.
 NUDGE_OUTCOMES: tuple[str, ...] = (
     "no_contact",

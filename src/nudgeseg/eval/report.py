@@ -41,7 +41,7 @@ from typing import Any
 
 import numpy as np
 
-from nudgeseg.eval.anatomy import NUDGE_OUTCOMES, OBJECT_CLASSES
+from nudgeseg.eval.anatomy import GLUED_KIND, NUDGE_OUTCOMES, OBJECT_CLASSES, object_kind
 from nudgeseg.eval.methods import METHODS, TABLE_II_METHODS, TABLE_III_NOISE, NoiseSetting
 from nudgeseg.eval.runner import RESULTS_NAME, ResultsFile
 from nudgeseg.eval.sequences import SEQUENCES, TABLE_SEQUENCES
@@ -585,6 +585,53 @@ def _anatomy_table(res: _Results, part: str, keys: Sequence[str], title: str) ->
     return Table(title, ["Sequence", "Method", "trials", part, *keys], rows)
 
 
+def table_anatomy_by_object(res: _Results) -> Table | None:
+    """Per sequence, method and kind of object (:func:`~nudgeseg.eval.anatomy.object_kind`),
+    without flow noise: how many objects of that kind the trials held, their mean IoU and
+    the share of them in each class. Only sequences with more than one kind."""
+    groups: dict[tuple[str, str], dict[str, list[dict[str, Any]]]] = {}
+    for r in res.ok:
+        per = (r.get("anatomy") or {}).get("per_object")
+        if r.get("noise", "none") != "none" or not isinstance(per, list):
+            continue
+        kinds = groups.setdefault((r["sequence"], r["method"]), {})
+        for o in per:
+            kinds.setdefault(object_kind(str(o.get("name") or "")), []).append(o)
+    rows = []
+    for s in res.sequences:
+        names = {k for (seq, _), kinds in groups.items() if seq == s for k in kinds}
+        if len(names) < 2:
+            continue
+        for m in res.methods:
+            kinds = groups.get((s, m))
+            if not kinds:
+                continue
+            for kind in sorted(kinds, key=lambda k: (k == GLUED_KIND, k)):
+                objs = kinds[kind]
+                seen = [float(o.get("iou") or 0.0) for o in objs if o.get("why") != "not_visible"]
+                iou = f"{sum(seen) / len(seen):.2f}" if seen else "–"
+                cells = [
+                    f"{100.0 * sum(o.get('class') == c for o in objs) / len(objs):.0f}"
+                    for c in OBJECT_CLASSES
+                ]
+                rows.append([_paper_seq_name(s), m, kind or "–", str(len(objs)), iou, *cells])
+    if not rows:
+        return None
+    table = Table(
+        "Failure anatomy by object: ground-truth objects of each kind by class (%)",
+        ["Sequence", "Method", "object", "objects", "IoU", *OBJECT_CLASSES],
+        rows,
+    )
+    table.notes.append(
+        "Objects pooled over the trials by kind: a scanned object by its folder name, the "
+        "procedural ones by their stem, glued groups together. IoU: the mean of each object's "
+        "IoU with its matched segment (0 if none), over the objects visible at the end, as "
+        "the metrics count them. Runs "
+        "without flow noise; sequences with a single kind are left out."
+    )
+    return table
+
+
 ANATOMY_INTRO = (
     "Why active methods fail, from the simulator's ground truth: the share of ground-truth "
     "objects in each class and of nudges in each outcome (rows sum to 100 %). Result lines "
@@ -615,7 +662,8 @@ def tables_anatomy(res: _Results) -> list[Table]:
             "already had IoU >= 0.75 in the hypothesis before the nudge (moved_only_finished); "
             "otherwise moved_something_new. Pooled over trials."
         )
-    return [t for t in (objects, nudges) if t is not None]
+    by_object = table_anatomy_by_object(res)
+    return [t for t in (objects, nudges, by_object) if t is not None]
 
 
 def _anatomy_lines(r: dict[str, Any]) -> list[str]:

@@ -426,13 +426,21 @@ def _folder_parts(
     return [folder_part(entries[i], max_texture_size=mts) for i in chosen]
 
 
+#: Name stems of the procedural objects: part ``i`` of a scene is ``f"{stem}{i}"``, so the
+#: number says nothing about the object (the report groups them by stem).
+PROCEDURAL_STEMS: dict[str, str] = {"rocks": "rock", "grassmoss": "moss"}
+
 OBJECT_SETS: dict[str, ObjectSet] = {
     "rocks": ObjectSet(
         "rocks",
         (5, 7),
         (0, 0),
         _procedural_parts(
-            procedural.rock_mesh, procedural.stone_texture, (0.04, 0.065), "rock", 2600.0
+            procedural.rock_mesh,
+            procedural.stone_texture,
+            (0.04, 0.065),
+            PROCEDURAL_STEMS["rocks"],
+            2600.0,
         ),
         description="procedural irregular rocks with stone textures",
     ),
@@ -441,7 +449,11 @@ OBJECT_SETS: dict[str, ObjectSet] = {
         (5, 8),
         (1, 2),
         _procedural_parts(
-            procedural.clump_mesh, procedural.moss_texture, (0.045, 0.07), "moss", 700.0
+            procedural.clump_mesh,
+            procedural.moss_texture,
+            (0.045, 0.07),
+            PROCEDURAL_STEMS["grassmoss"],
+            700.0,
         ),
         description="look-alike grass/moss clumps, some pairs glued",
     ),
