@@ -6,7 +6,15 @@ are NudgeSegConfig fields or "component.field" (e.g. "policy.distance_m").
 
     python benchmarks/tune_nudgeseg.py --objects rocks --seeds 0-4 \
         --set '{"policy.distance_m": 0.005}' [--flow dis|oracle] [--robot arm|quadrotor]
-        [--workers 2] [--pictures DIR]
+        [--workers 2] [--pictures DIR] [--against '{}']
+
+With ``--against OVERRIDES`` the same seeds also run with those overrides (``'{}'``: the
+defaults), and the script prints the paired difference, ``--set`` minus ``--against``,
+of IoU, DR_75 and nudges: the mean over the seeds with its 95 % Student-t interval, and
+how many trials came out the same. Pairing takes out how hard each scene is, which is
+most of the spread between trials; what is left is the change itself and the noise of
+trajectories that part ways after a changed decision (about +-0.01-0.02 IoU over 30
+seeds of the same sequence).
 """
 
 from __future__ import annotations
@@ -107,8 +115,21 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     add_trial_arguments(ap, objects="rocks")
     ap.add_argument("--pictures", default=None, help="write each trial's pictures under DIR")
+    ap.add_argument(
+        "--against",
+        default=None,
+        help="JSON config overrides of a baseline run on the same seeds ('{}': the "
+        "defaults); prints the paired difference --set minus --against",
+    )
     args = ap.parse_args()
     seeds = parse_seeds(args.seeds)
+    for name in ("set", "against"):
+        text = getattr(args, name)
+        if text is not None:
+            try:
+                _config(json.loads(text))
+            except (ValueError, TypeError, AttributeError) as e:
+                raise SystemExit(f"--{name} {text!r} is not a config override: {e}") from None
     rows = map_trials(_one, [(s, args) for s in seeds], args.workers)
     print("seed   iou  dr50  dr75 iou_s segs objs nudges termination seconds")
     for r in rows:
@@ -123,6 +144,33 @@ def main() -> None:
         f"nudges {np.mean([r[7] for r in rows]):.1f}  ({args.objects}, {args.flow}, {args.robot})"
     )
     _print_anatomy(rows)
+    if args.against is not None:
+        base_args = argparse.Namespace(**{**vars(args), "set": args.against, "pictures": None})
+        base = map_trials(_one, [(s, base_args) for s in seeds], args.workers)
+        _print_paired(rows, base, args.set, args.against)
+
+
+def _print_paired(rows: list[tuple], base: list[tuple], variant: str, against: str) -> None:
+    """Per metric: the two means and the paired difference with its 95 % t-interval."""
+    from scipy import stats
+
+    print(f"PAIRED {variant} minus {against} ({len(rows)} seeds)")
+    for name, col in (("iou", 1), ("dr75", 3), ("nudges", 7)):
+        a = np.array([r[col] for r in rows], dtype=float)
+        b = np.array([r[col] for r in base], dtype=float)
+        ok = np.isfinite(a) & np.isfinite(b)
+        d = a[ok] - b[ok]
+        half = (
+            float(stats.t.ppf(0.975, d.size - 1) * d.std(ddof=1) / np.sqrt(d.size))
+            if d.size > 1
+            else float("nan")
+        )
+        print(
+            f"  {name:6s} {b[ok].mean():7.3f} -> {a[ok].mean():7.3f}  "
+            f"difference {d.mean():+.3f} +- {half:.3f}"
+        )
+    same = sum(r[1:8] == q[1:8] for r, q in zip(rows, base, strict=True))
+    print(f"  trials the same in every score: {same} of {len(rows)}")
 
 
 def _print_anatomy(rows: list[tuple]) -> None:
