@@ -151,6 +151,22 @@ def test_full_resolution_rho_reads_its_evidence_pixel_by_pixel() -> None:
         plain.full_error(out, half, x)
 
 
+def test_inference_gives_bit_for_bit_what_training_computes() -> None:
+    """Without gradients the blend and the pooling take faster paths; same numbers."""
+    net = build_refine_network(RefineConfig(channels=(4, 4, 4), full_rho=True), seed=2)
+    with torch.no_grad():  # random weights, so that every neighbour weighs in
+        for p in net.parameters():
+            p.add_(0.3 * torch.randn_like(p))
+    x = torch.randn(1, 8, 40, 56)
+    half = torch.randn(1, 2, 20, 28)
+    trained = net(x, half)
+    feats = net.rho_features(trained, half, x)
+    with torch.no_grad():
+        inferred = net(x, half)
+        assert torch.equal(inferred, trained.detach())
+        assert torch.equal(net.rho_features(inferred, half, x), feats.detach())
+
+
 def test_a_flow_with_the_full_resolution_rho_keeps_the_flow(tmp_path: Path) -> None:
     import dataclasses
 
