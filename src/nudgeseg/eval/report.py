@@ -603,11 +603,11 @@ def table_anatomy_by_object(res: _Results) -> Table | None:
         if len(names) < 2:
             continue
         for m in res.methods:
-            kinds = groups.get((s, m))
-            if not kinds:
+            pooled = groups.get((s, m))
+            if not pooled:
                 continue
-            for kind in sorted(kinds, key=lambda k: (k == GLUED_KIND, k)):
-                objs = kinds[kind]
+            for kind in sorted(pooled, key=lambda k: (k == GLUED_KIND, k)):
+                objs = pooled[kind]
                 seen = [float(o.get("iou") or 0.0) for o in objs if o.get("why") != "not_visible"]
                 iou = f"{sum(seen) / len(seen):.2f}" if seen else "–"
                 cells = [
