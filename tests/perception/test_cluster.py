@@ -225,6 +225,25 @@ def test_neighbour_graph_is_exactly_the_conjunction_of_eqs_2_to_4() -> None:
     np.testing.assert_array_equal(sparse_labels.labels_ == -1, dense_labels.labels_ == -1)
 
 
+def test_dbscan_on_the_graph_gives_the_labels_of_scikit_learns_fit() -> None:
+    """The graph's rows are DBSCAN's neighbourhoods, so scikit-learn's expansion run on
+    them directly gives what DBSCAN.fit gives: cluster numbers, border points, noise."""
+    from nudgeseg.perception.cluster import _dbscan_fit, _dbscan_on_graph
+
+    rng = np.random.default_rng(3)
+    for trial in range(12):
+        cfg = ClusterConfig(tau_d=10.0, tau_m=0.6, tau_a=0.4, min_samples=int(3 + trial % 6))
+        cells = rng.choice(30 * 30, size=400, replace=False)
+        rows, cols = np.divmod(cells, 30)
+        # a few patches of similar motion among random ones: clusters, borders, noise
+        mag = np.where(cols < 15, 3.0, 5.0) + rng.normal(0.0, 0.3, rows.size)
+        ang = np.where(rows < 15, 0.2, 1.2) + rng.normal(0.0, 0.15, rows.size)
+        graph = neighbour_graph(rows, cols, mag, ang, step=4, config=cfg)
+        direct, fitted = _dbscan_on_graph(graph, cfg), _dbscan_fit(graph, cfg)
+        np.testing.assert_array_equal(direct, fitted)
+        assert direct.max() >= 1 and (direct == -1).any()  # several clusters, and noise
+
+
 def test_homography_only_flow_yields_no_segments_and_object_on_top_is_found() -> None:
     hom = np.array([[1.0, 0.004, 2.0], [-0.003, 1.002, -1.5], [1e-5, -2e-5, 1.0]])
     drift = homography_flow(hom, (H, W))

@@ -620,10 +620,41 @@ def _lattice_edges(
     return np.concatenate(src_parts), np.concatenate(dst_parts), np.concatenate(dist_parts)
 
 
+try:  # scikit-learn's DBSCAN expansion itself (Cython), see _dbscan_on_graph
+    from sklearn.cluster._dbscan_inner import dbscan_inner as _sklearn_dbscan_inner
+except ImportError:  # pragma: no cover - a scikit-learn that moved it: the public path
+    _sklearn_dbscan_inner = None
+
+
 def _dbscan_on_graph(graph: sp.csr_matrix, config: ClusterConfig) -> NDArray[np.intp]:
-    """DBSCAN labels (-1 = noise) of the points of a :func:`neighbour_graph`."""
-    if graph.shape[0] == 0:
+    """DBSCAN labels (-1 = noise) of the points of a :func:`neighbour_graph`.
+
+    ``DBSCAN(metric="precomputed").fit`` on a sparse graph copies it, stores its
+    diagonal, sorts each row by distance, asks ``NearestNeighbors`` for the entries
+    within ``eps`` and counts them, then runs its expansion (``dbscan_inner``) on the
+    core flags and the neighbourhoods. A :func:`neighbour_graph` already is what those
+    steps make: every diagonal entry stored, rows sorted by distance, every entry below
+    ``tau_d`` = ``eps``. So the neighbourhoods are its rows and the counts its row
+    lengths, and scikit-learn's own expansion gives the same labels at about half the
+    time of ``fit`` (a third of the step's clustering on a few hundred points).
+    ``tests/perception/test_cluster.py`` checks the two against each other; the public
+    path is used if scikit-learn no longer has the function where this looks for it.
+    """
+    n = graph.shape[0]
+    if n == 0:
         return np.zeros(0, np.intp)
+    if _sklearn_dbscan_inner is not None:
+        neighborhoods = np.empty(n, dtype=object)
+        neighborhoods[:] = np.split(graph.indices.astype(np.intp), graph.indptr[1:-1])
+        core = np.asarray(np.diff(graph.indptr) >= config.min_samples, dtype=np.uint8)
+        labels = np.full(n, -1, dtype=np.intp)
+        _sklearn_dbscan_inner(core, neighborhoods, labels)
+        return labels
+    return _dbscan_fit(graph, config)
+
+
+def _dbscan_fit(graph: sp.csr_matrix, config: ClusterConfig) -> NDArray[np.intp]:
+    """:func:`_dbscan_on_graph` through scikit-learn's public ``DBSCAN.fit``."""
     # With a sparse precomputed matrix, DBSCAN counts exactly the stored entries whose
     # value is <= eps as neighbours, explicit zeros included. All stored distances are
     # < tau_d, so eps = tau_d admits every edge that passed Eqs. (2)-(4) and no other;
