@@ -644,8 +644,12 @@ def _dbscan_on_graph(graph: sp.csr_matrix, config: ClusterConfig) -> NDArray[np.
     if n == 0:
         return np.zeros(0, np.intp)
     if _sklearn_dbscan_inner is not None:
+        # One view of the graph's indices per row (np.split makes the same views
+        # several times slower, through two swapaxes a row).
+        indices, bounds = graph.indices.astype(np.intp), graph.indptr.tolist()
         neighborhoods = np.empty(n, dtype=object)
-        neighborhoods[:] = np.split(graph.indices.astype(np.intp), graph.indptr[1:-1])
+        for i in range(n):
+            neighborhoods[i] = indices[bounds[i] : bounds[i + 1]]
         core = np.asarray(np.diff(graph.indptr) >= config.min_samples, dtype=np.uint8)
         labels = np.full(n, -1, dtype=np.intp)
         _sklearn_dbscan_inner(core, neighborhoods, labels)
