@@ -72,3 +72,21 @@ def test_segment_windows_pads_clips_and_narrows() -> None:
     for _, box in segment_windows(labels):
         labels[box] = 0
     assert not labels.any()
+
+
+def test_nonzero_in_the_box_is_numpys_nonzero() -> None:
+    from nudgeseg.perception.morphology import nonzero
+
+    rng = np.random.default_rng(5)
+    masks = [np.zeros((30, 40), bool), np.ones((30, 40), bool)]
+    for _ in range(6):
+        m = np.zeros((30, 40), bool)
+        r, c = rng.integers(0, 30), rng.integers(0, 40)
+        m[r : r + rng.integers(1, 10), c : c + rng.integers(1, 12)] = True
+        m &= rng.random(m.shape) < 0.7
+        masks.append(m)
+    for m in masks:
+        got, want = nonzero(m), np.nonzero(m)
+        for g, w in zip(got, want, strict=True):
+            np.testing.assert_array_equal(g, w)
+            assert g.dtype == w.dtype

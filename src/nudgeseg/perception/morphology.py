@@ -22,6 +22,7 @@ __all__ = [
     "fill_holes",
     "holes",
     "near_segments",
+    "nonzero",
     "open_mask",
     "segment_windows",
     "uncrop",
@@ -115,6 +116,18 @@ def bounding_box(mask: NDArray[np.bool_], *, margin_px: int = 0) -> Box | None:
         slice(max(int(rows[0]) - margin_px, 0), min(int(rows[-1]) + margin_px + 1, h)),
         slice(max(int(cols[0]) - margin_px, 0), min(int(cols[-1]) + margin_px + 1, w)),
     )
+
+
+def nonzero(mask: NDArray[np.bool_]) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
+    """``np.nonzero(mask)`` of an (H, W) mask, the same arrays in the same order, found
+    within the mask's bounding box: on a whole frame with a small mask, two cheap
+    projections and a scan of the box instead of a scan of every pixel."""
+    box = bounding_box(mask)
+    if box is None:
+        empty = np.zeros(0, np.intp)
+        return empty, empty.copy()
+    rows, cols = np.nonzero(mask[box])
+    return rows + box[0].start, cols + box[1].start
 
 
 def uncrop(crop: NDArray[_T], box: Box, shape: tuple[int, int]) -> NDArray[_T]:
