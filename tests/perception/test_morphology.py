@@ -90,3 +90,16 @@ def test_nonzero_in_the_box_is_numpys_nonzero() -> None:
         for g, w in zip(got, want, strict=True):
             np.testing.assert_array_equal(g, w)
             assert g.dtype == w.dtype
+
+
+def test_isin_labels_is_numpys_isin_on_label_images() -> None:
+    from nudgeseg.perception.morphology import isin_labels
+
+    rng = np.random.default_rng(6)
+    lab = rng.integers(0, 9, size=(20, 30)).astype(np.uint16)
+    for values in ([], [0], [3, 5], [8, 8, 2], [12], np.array([[1, 4], [4, 40]])):
+        want = np.isin(lab, values)
+        np.testing.assert_array_equal(isin_labels(lab, values), want)
+    comp = rng.integers(0, 5, size=(7, 9)).astype(np.int32)
+    np.testing.assert_array_equal(isin_labels(comp, {1, 2}), np.isin(comp, [1, 2]))
+    assert not isin_labels(np.zeros((3, 3), np.uint16), [1]).any()

@@ -42,7 +42,13 @@ from nudgeseg.perception.checks import (
     check_mask,
 )
 from nudgeseg.perception.flow import warp_by_flow
-from nudgeseg.perception.morphology import disk, fill_holes, open_mask, segment_windows
+from nudgeseg.perception.morphology import (
+    disk,
+    fill_holes,
+    isin_labels,
+    open_mask,
+    segment_windows,
+)
 
 __all__ = [
     "ClusterConfig",
@@ -730,7 +736,7 @@ def _cluster_moving(
     more = _cluster_pass(flow, left, dataclasses.replace(config, grid_step=step), min_area)
     if more.any() and config.second_pass_isolated and labels.any():
         near = cv2.dilate((labels > 0).view(np.uint8), np.ones((5, 5), np.uint8)).view(bool)
-        more[np.isin(more, more[near])] = 0
+        more[isin_labels(more, more[near])] = 0
     if not more.any():
         return labels
     top = int(labels.max())

@@ -89,6 +89,7 @@ from nudgeseg.perception.morphology import (
     bounding_box,
     disk,
     holes,
+    isin_labels,
     open_mask,
     segment_windows,
 )
@@ -717,7 +718,7 @@ def _refine_in_box(
     clus_area = {k: a for k, a in _areas(clus).items() if a >= min_area}
     prop_area = _areas(prop)
     inter = _intersections(clus, prop)
-    claimed = np.isin(clus, list(clus_area)) if clus_area else np.zeros(prop.shape, bool)
+    claimed = isin_labels(clus, clus_area) if clus_area else np.zeros(prop.shape, bool)
 
     # Matches of the if-branch of Algorithm 1: overlap over the smaller mask > τ_H.
     matches: dict[int, list[int]] = {c: [] for c in clus_area}
@@ -765,7 +766,7 @@ def _cluster_pieces(
         return [(cmask, ps[0], c)]  # "update masks"
     # Several owners: divide the cluster among them, each pixel to the segment it lies
     # in, cluster pixels on no owner to the nearest one.
-    seeds = np.where(np.isin(prop, owners), prop, 0)
+    seeds = np.where(isin_labels(prop, owners), prop, 0)
     _, (iv, iu) = ndimage.distance_transform_edt(seeds == 0, return_indices=True)
     owner = seeds[iv, iu]
     out = []
@@ -1411,7 +1412,7 @@ def regularize(
             seg = open_mask(seg.view(np.uint8), config.smooth_radius_px) > 0
         n, comp, stats, _ = cv2.connectedComponentsWithStats(seg.view(np.uint8), connectivity=8)
         big = np.flatnonzero(stats[:, cv2.CC_STAT_AREA] >= min_area_px)
-        seg = np.isin(comp, big[big > 0])
+        seg = isin_labels(comp, big[big > 0])
         target = out[box]
         target[seg & (target == 0)] = k
     areas = np.bincount(out.ravel(), minlength=int(labels.max()) + 1)

@@ -8,7 +8,7 @@ of side ``2 r + 1``), never by their side.
 from __future__ import annotations
 
 import functools
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from typing import TypeVar
 
 import cv2
@@ -20,6 +20,7 @@ __all__ = [
     "bounding_box",
     "disk",
     "fill_holes",
+    "isin_labels",
     "holes",
     "near_segments",
     "nonzero",
@@ -116,6 +117,20 @@ def bounding_box(mask: NDArray[np.bool_], *, margin_px: int = 0) -> Box | None:
         slice(max(int(rows[0]) - margin_px, 0), min(int(rows[-1]) + margin_px + 1, h)),
         slice(max(int(cols[0]) - margin_px, 0), min(int(cols[-1]) + margin_px + 1, w)),
     )
+
+
+def isin_labels(labels: NDArray[np.integer], values: Iterable[int]) -> NDArray[np.bool_]:
+    """``np.isin(labels, values)`` for a label image of non-negative integers, by a
+    lookup table instead of a sort: the same mask."""
+    lab = np.asarray(labels)
+    top = int(lab.max(initial=0))
+    lut = np.zeros(top + 1, bool)
+    picked = np.asarray(
+        values if isinstance(values, np.ndarray) else list(values), dtype=np.int64
+    ).ravel()
+    picked = picked[(picked >= 0) & (picked <= top)]
+    lut[picked] = True
+    return lut[lab]
 
 
 def nonzero(mask: NDArray[np.bool_]) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
