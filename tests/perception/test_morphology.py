@@ -75,7 +75,7 @@ def test_segment_windows_pads_clips_and_narrows() -> None:
 
 
 def test_nonzero_in_the_box_is_numpys_nonzero() -> None:
-    from nudgeseg.perception.morphology import nonzero
+    from nudgeseg.perception.morphology import nonzero_in_box
 
     rng = np.random.default_rng(5)
     masks = [np.zeros((30, 40), bool), np.ones((30, 40), bool)]
@@ -86,7 +86,7 @@ def test_nonzero_in_the_box_is_numpys_nonzero() -> None:
         m &= rng.random(m.shape) < 0.7
         masks.append(m)
     for m in masks:
-        got, want = nonzero(m), np.nonzero(m)
+        got, want = nonzero_in_box(m), np.nonzero(m)
         for g, w in zip(got, want, strict=True):
             np.testing.assert_array_equal(g, w)
             assert g.dtype == w.dtype

@@ -23,7 +23,7 @@ __all__ = [
     "isin_labels",
     "holes",
     "near_segments",
-    "nonzero",
+    "nonzero_in_box",
     "open_mask",
     "segment_windows",
     "uncrop",
@@ -133,7 +133,7 @@ def isin_labels(labels: NDArray[np.integer], values: Iterable[int]) -> NDArray[n
     return lut[lab]
 
 
-def nonzero(mask: NDArray[np.bool_]) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
+def nonzero_in_box(mask: NDArray[np.bool_]) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
     """``np.nonzero(mask)`` of an (H, W) mask, the same arrays in the same order, found
     within the mask's bounding box: on a whole frame with a small mask, two cheap
     projections and a scan of the box instead of a scan of every pixel."""

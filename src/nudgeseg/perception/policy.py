@@ -38,11 +38,10 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy import ndimage
 
 from nudgeseg.perception.belief import PileBelief
 from nudgeseg.perception.checks import MIN_OBJECT_AREA_PX, check_flow, check_labels, check_mask
-from nudgeseg.perception.morphology import bounding_box, nonzero
+from nudgeseg.perception.morphology import bounding_box, nonzero_in_box, segment_windows
 from nudgeseg.perception.pile import PileEstimate
 from nudgeseg.perception.termination import push_across, verification_nudge
 
@@ -169,15 +168,7 @@ def cluster_statistics(
     occupied = bounding_box(labels > 0)
     if occupied is None:
         return []
-    r0, c0 = occupied[0].start, occupied[1].start
-    found: list[tuple[slice, slice] | None] = ndimage.find_objects(labels[occupied])  # type: ignore[assignment]
-    for k, part in enumerate(found, start=1):
-        if part is None:
-            continue
-        box = (
-            slice(part[0].start + r0, part[0].stop + r0),
-            slice(part[1].start + c0, part[1].stop + c0),
-        )
+    for k, box in segment_windows(labels, area=occupied):
         mask = labels[box] == k
         rows, cols = np.nonzero(mask)
         area = int(rows.size)
@@ -369,7 +360,7 @@ def _eigen(
     gen: np.random.Generator,
 ) -> NudgeDecision:
     """The paper's policy (Sec. II-B-1): second largest κ along v_min, else largest κ."""
-    vs, us = nonzero(labels > 0)
+    vs, us = nonzero_in_box(labels > 0)
     pile_centre = np.array([us.mean(), vs.mean()])
     order = sorted(stats, key=lambda st: st.kappa, reverse=True)
     if len(order) == 1:

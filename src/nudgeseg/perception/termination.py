@@ -33,7 +33,7 @@ from numpy.typing import NDArray
 
 from nudgeseg.perception.checks import check_labels, check_mask
 from nudgeseg.perception.masks import ForwardMap, SegmentEvent, mean_iou, warp_labels
-from nudgeseg.perception.morphology import Box, disk, near_segments, nonzero, open_mask
+from nudgeseg.perception.morphology import Box, disk, near_segments, nonzero_in_box, open_mask
 
 __all__ = [
     "TerminationConfig",
@@ -269,7 +269,7 @@ def verification_nudge(
     if not mask.any():
         raise ValueError("mask must contain at least one True pixel")
     h, w = mask.shape
-    vs, us = nonzero(mask)
+    vs, us = nonzero_in_box(mask)
     centre = np.array([us.mean(), vs.mean()])
     if towards is not None:
         centre = np.asarray(towards, dtype=np.float64).reshape(2)
@@ -313,7 +313,7 @@ def push_across(
     avoided, and ``not_from`` (directions tried already) sends it from another side.
     See :func:`verification_nudge`.
     """
-    pv, pu = nonzero(np.asarray(pile, dtype=bool))
+    pv, pu = nonzero_in_box(np.asarray(pile, dtype=bool))
     return verification_nudge(
         region,
         offset_px=offset_px,
