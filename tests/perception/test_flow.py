@@ -164,6 +164,27 @@ def test_oracle_rho_marks_both_sides_of_a_motion_boundary() -> None:
         OracleFlow(lambda i, j: (gt, valid), edge_radius_px=-1)
 
 
+def test_oracle_rho_stays_low_on_a_turning_surface() -> None:
+    # A disc turning about its centre by 0.4 rad: its true flow changes by ~0.4 px per
+    # pixel, 8 px at its rim, but has no step anywhere inside it. rho must stay below the
+    # method's 2 px bound inside and mark the rim, where the disc meets the still table.
+    yy, xx = np.mgrid[0:H, 0:W].astype(np.float32)
+    cy, cx, r = 30.0, 40.0, 20.0
+    disc = (yy - cy) ** 2 + (xx - cx) ** 2 < r**2
+    gt = np.zeros((H, W, 2), np.float32)
+    gt[..., 0] = np.where(disc, -0.4 * (yy - cy), 0.0)
+    gt[..., 1] = np.where(disc, 0.4 * (xx - cx), 0.0)
+    img = np.zeros((H, W), np.uint8)
+    rho = (
+        OracleFlow(lambda i, j: (gt, np.ones((H, W), bool)))
+        .estimate(frame(img, 0), frame(img, 1))
+        .uncertainty
+    )
+    inner = (yy - cy) ** 2 + (xx - cx) ** 2 < (r - 3) ** 2
+    assert rho[inner].max() < 1.0
+    assert rho[int(cy), int(cx + r - 1)] > 5.0 and rho[int(cy), int(cx + r + 1)] > 5.0
+
+
 def test_registry() -> None:
     assert set(FLOW_BACKENDS) >= {"dis", "oracle"}
     dis = make_flow_estimator("dis", preset="fast")

@@ -332,6 +332,22 @@ class DISFlow(ImageFlowEstimator):
         return FlowResult(flow=flow, uncertainty=rho)
 
 
+def _flow_jump(flow: NDArray[np.float32]) -> NDArray[np.float32]:
+    """Per pixel, the largest flow difference (Euclidean, pixels) to one of its four
+    neighbours, (H, W) float32: the step of the flow across a pixel edge. A motion
+    boundary gives both pixels beside it the full motion difference; a smooth flow (a
+    rolling ball, a turning box, the table under a camera move) only its gradient."""
+    f = np.asarray(flow, dtype=np.float32)
+    jump = np.zeros(f.shape[:2], np.float32)
+    across = np.hypot(*(f[:, 1:] - f[:, :-1]).transpose(2, 0, 1))
+    np.maximum(jump[:, 1:], across, out=jump[:, 1:])
+    np.maximum(jump[:, :-1], across, out=jump[:, :-1])
+    down = np.hypot(*(f[1:] - f[:-1]).transpose(2, 0, 1))
+    np.maximum(jump[1:], down, out=jump[1:])
+    np.maximum(jump[:-1], down, out=jump[:-1])
+    return jump
+
+
 class OracleFlow:
     """ORACLE flow backend: replays ground-truth flow, for evaluation only.
 
@@ -341,18 +357,29 @@ class OracleFlow:
 
     Pixels the ground truth marks invalid (occluded in frame j, or leaving the image)
     have no visible correspondence: their rho is ``invalid_uncertainty``. Valid pixels
-    get the flow's local discontinuity, the range (max - min, per component, then the
-    norm) of the true flow within ``edge_radius_px``: zero inside a surface, the motion
-    difference at a motion boundary. That is the ideal rho in the same sense the flow is
-    the ideal flow: the paper's rho (Sec. II-A) is a network's aleatoric uncertainty, high
-    at occlusions *and* on both sides of every motion boundary, where a pixel's flow is
-    ambiguous at the resolution of any estimator. Occlusion alone is not enough: a
-    sideways camera move occludes only one side of each object, a band one or two pixels
-    wide at the YCB camera, and the active step's morphology erases it, so an
-    occlusion-only rho found almost no pile (pile IoU 0.01-0.04 in 15 of 25 YCB
-    evaluation trials of ``--all``, which then nudged nothing). The flow itself is kept as
-    the lookup gives it (the simulator's is the point's true motion), so that callers can
-    tell a pixel leaving the view (its flow points outside) from an occluded one.
+    get the flow's local discontinuity: the largest step of the true flow between two
+    neighbouring pixels (:func:`_flow_jump`), spread over ``edge_radius_px``. It is zero
+    inside a rigidly moving surface, about the flow's gradient on a turning one, and the
+    motion difference on both sides of a motion boundary. That is the ideal rho in the
+    same sense the flow is the ideal flow: the paper's rho (Sec. II-A) is a network's
+    aleatoric uncertainty, high at occlusions *and* on both sides of every motion
+    boundary, where a pixel's flow is ambiguous at the resolution of any estimator.
+    Occlusion alone is not enough: a sideways camera move occludes only one side of each
+    object, a band one or two pixels wide at the YCB camera, and the active step's
+    morphology erases it, so an occlusion-only rho found almost no pile (pile IoU
+    0.01-0.04 in 15 of 25 YCB evaluation trials of ``--all``, which then nudged nothing).
+
+    Our choice, and why not the flow's range: until 2026-12-21 the discontinuity was the
+    range (max - min per component, then the norm) of the flow within 4 px. On an object
+    that rolls or turns under the tool the true flow changes by 0.2-0.5 px per pixel
+    (a tennis ball rolled 20 mm: its top moves twice as far as its rim), so the range over
+    9 px passed the method's 2 px bound over the whole of a small object, and nudges with
+    exact flow saw nothing move (tuning seeds 0-7 of ``ycb-more``: 51 % of the nudges
+    "contact, no motion seen", IoU 0.28, against DIS's 0.34). The jump spread by 1 px
+    gave 0.50 there, and on tuning seeds 0-29 YCB 0.733 -> 0.756, GrassMoss 0.751 ->
+    0.770, Rocks 0.822 -> 0.823 (docs/issue10.md). The flow itself is kept as the lookup
+    gives it (the simulator's is the point's true motion), so that callers can tell a
+    pixel leaving the view (its flow points outside) from an occluded one.
     """
 
     name = "oracle"
@@ -362,7 +389,7 @@ class OracleFlow:
         lookup: FlowLookup,
         *,
         invalid_uncertainty: float = 100.0,
-        edge_radius_px: int = 4,
+        edge_radius_px: int = 1,
     ) -> None:
         if not callable(lookup):
             raise ValueError(f"lookup must be callable (i, j) -> (flow, valid), got {lookup!r}")
@@ -388,12 +415,9 @@ class OracleFlow:
         shape = reference.image.shape
         valid = check_mask("valid (from lookup)", np.asarray(valid), shape)
         flow = check_flow("flow (from lookup)", flow, shape)
-        edge = np.zeros(shape, np.float32)
+        edge: NDArray[np.float32] = np.zeros(shape, np.float32)
         if self.edge_radius_px > 0:
-            kernel = disk(self.edge_radius_px)
-            f = np.ascontiguousarray(flow, dtype=np.float32)
-            spread = cv2.dilate(f, kernel) - cv2.erode(f, kernel)
-            edge = np.hypot(spread[..., 0], spread[..., 1]).astype(np.float32)
+            edge = np.asarray(cv2.dilate(_flow_jump(flow), disk(self.edge_radius_px)), np.float32)
         rho = np.where(valid, edge, self.invalid_uncertainty).astype(np.float32)
         return FlowResult(flow=flow, uncertainty=rho)
 
