@@ -217,6 +217,8 @@ def test_dis_config_rejects_bad_values() -> None:
         DISConfig(preset="slow")  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="rho_blur_sigma"):
         DISConfig(rho_blur_sigma=-1.0)
+    with pytest.raises(ValueError, match="crop_finest_scale must be >= 0 or None, got -1"):
+        DISConfig(crop_finest_scale=-1)
 
 
 def test_dis_rejects_bad_images() -> None:
@@ -265,10 +267,25 @@ def test_the_flow_of_a_crop_is_computed_on_the_crop_only() -> None:
     box = (slice(40, 200), slice(60, 260))
     dis = DISFlow()
     crop = estimate_crop(dis, frame(a, 0), frame(b, 1), box)
-    own = dis.estimate_images(np.ascontiguousarray(a[box]), np.ascontiguousarray(b[box]))
+    # A crop is solved down to crop_finest_scale (0), the whole frame to finest_scale (1).
+    fine = DISFlow(DISConfig(finest_scale=0))
+    own = fine.estimate_images(np.ascontiguousarray(a[box]), np.ascontiguousarray(b[box]))
     assert crop.flow.shape == (160, 200, 2) and crop.uncertainty.shape == (160, 200)
     # (equal up to DIS's multi-threaded summation order)
     np.testing.assert_allclose(crop.flow, own.flow, atol=1e-4)
+    np.testing.assert_allclose(crop.uncertainty, own.uncertainty, atol=1e-3)
+    coarse = dis.estimate_images(np.ascontiguousarray(a[box]), np.ascontiguousarray(b[box]))
+    assert np.abs(crop.flow - coarse.flow).max() > 1e-3
+    same = DISFlow(DISConfig(crop_finest_scale=None))
+    np.testing.assert_allclose(
+        estimate_crop(same, frame(a, 0), frame(b, 1), box).flow, coarse.flow, atol=1e-4
+    )
+    # With no box (the roi addition off) the whole frame goes through the crop path.
+    np.testing.assert_allclose(
+        estimate_crop(dis, frame(a, 0), frame(b, 1), None).flow,
+        fine.estimate_images(a, b).flow,
+        atol=1e-4,
+    )
     inner = disc[box] & (cv2.erode(disc[box].astype(np.uint8), np.ones((15, 15))) > 0)
     np.testing.assert_allclose(np.median(crop.flow[inner], axis=0), (5, 2), atol=0.3)
 

@@ -42,7 +42,8 @@ CONFIG = NudgeSegConfig(
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("live") / "recording"
-    fake = FakeRobot(n_blobs=3, seed=2)
+    # A scene in which every nudge touches a blob (test_live_on_a_sequence_...).
+    fake = FakeRobot(n_blobs=3, seed=6)
     robot = RecordingRobot(fake, out, labels_of=lambda i: fake.labels(), source={"seed": 0})
     run_nudgeseg(robot, make_flow_estimator("dis"), config=CONFIG, seed=0)
     return out

@@ -97,9 +97,14 @@ def estimate_crop(
     run on the crop, which costs in proportion to its area), otherwise crops the
     full-frame :meth:`FlowEstimator.estimate`. ``box`` None is the whole frame.
     """
-    if box is None:
-        return estimator.estimate(reference, moving)
     crop = getattr(estimator, "estimate_crop", None)
+    if box is None:
+        if crop is None:
+            return estimator.estimate(reference, moving)
+        # The whole frame as a crop: a backend that treats crops apart (DIS's
+        # crop_finest_scale) does so with the ``roi`` addition off as well.
+        h, w = reference.image.shape[:2]
+        box = (slice(0, h), slice(0, w))
     if crop is not None:
         return crop(reference, moving, box)  # type: ignore[no-any-return]
     full = estimator.estimate(reference, moving)
@@ -207,6 +212,18 @@ class DISConfig:
     uncertainty: Literal["forward_backward", "photometric", "none"] = "forward_backward"
     rho_blur_sigma: float = 1.0  # Gaussian sigma smoothing rho against speckle, pixels (0 = off)
     finest_scale: int | None = 1  # finest pyramid level solved (0 = full res, None = preset's)
+    # The finest level of :meth:`DISFlow.estimate_crop`, which the loop calls for every
+    # nudge's pair of frames (the camera move of the active step goes through
+    # ``estimate``, at ``finest_scale``); None = ``finest_scale``. Our choice, not the
+    # paper's (whose flow is a network): at level 0 DIS solves the crop at full
+    # resolution and no longer blurs two neighbours' motions into each other over a
+    # 2-pixel grid. Tuning seeds 0-29, IoU (DR75), level 1 -> 0 on the nudges only: Rocks
+    # 0.737 -> 0.749 (68.0 -> 75.6 %), GrassMoss 0.767 -> 0.780 (71.7 -> 78.8 %), YCB
+    # 0.672 -> 0.678, YCB-attached 0.713 -> 0.745 (62.0 -> 69.2 %), with 0-2 fewer
+    # nudges; seeds 30-59 Rocks 0.764, GrassMoss 0.771, YCB-attached 0.750. It costs
+    # about 3x the time per call. Level 0 in the active step too lifted Rocks to 0.808
+    # but cost GrassMoss 0.029 (docs/issue10.md).
+    crop_finest_scale: int | None = 0
     variational_iterations: int | None = None  # variational refinement iterations (None = preset's)
     # Pixels between patch centres (None = the preset's, 4). 3 brings DIS on the loop's
     # crop back to the whole frame's end-point error on moving pixels (2.55 against
@@ -224,8 +241,10 @@ class DISConfig:
             )
         if not (np.isfinite(self.rho_blur_sigma) and self.rho_blur_sigma >= 0):
             raise ValueError(f"rho_blur_sigma must be >= 0, got {self.rho_blur_sigma}")
-        if self.finest_scale is not None and self.finest_scale < 0:
-            raise ValueError(f"finest_scale must be >= 0 or None, got {self.finest_scale}")
+        for name in ("finest_scale", "crop_finest_scale"):
+            value = getattr(self, name)
+            if value is not None and value < 0:
+                raise ValueError(f"{name} must be >= 0 or None, got {value}")
         if self.patch_stride is not None and self.patch_stride < 1:
             raise ValueError(f"patch_stride must be >= 1 or None, got {self.patch_stride}")
         if self.variational_iterations is not None and self.variational_iterations < 0:
@@ -297,30 +316,57 @@ class DISFlow(ImageFlowEstimator):
 
     def __init__(self, config: DISConfig = DISConfig()) -> None:
         self.config = config
-        self._dis = cv2.DISOpticalFlow.create(_PRESETS[config.preset])
-        if config.finest_scale is not None:
-            self._dis.setFinestScale(int(config.finest_scale))
-        if config.variational_iterations is not None:
-            self._dis.setVariationalRefinementIterations(int(config.variational_iterations))
-        if config.patch_stride is not None:
-            self._dis.setPatchStride(int(config.patch_stride))
+        self._dis = self._make(config.finest_scale)
+        crop = config.finest_scale if config.crop_finest_scale is None else config.crop_finest_scale
+        self._crop_dis = self._dis if crop == config.finest_scale else self._make(crop)
 
-    def _calc(self, i0: NDArray[np.uint8], i1: NDArray[np.uint8]) -> NDArray[np.float32]:
+    def _make(self, finest_scale: int | None) -> cv2.DISOpticalFlow:
+        config = self.config
+        dis = cv2.DISOpticalFlow.create(_PRESETS[config.preset])
+        if finest_scale is not None:
+            dis.setFinestScale(int(finest_scale))
+        if config.variational_iterations is not None:
+            dis.setVariationalRefinementIterations(int(config.variational_iterations))
+        if config.patch_stride is not None:
+            dis.setPatchStride(int(config.patch_stride))
+        return dis
+
+    def _calc(
+        self, i0: NDArray[np.uint8], i1: NDArray[np.uint8], dis: cv2.DISOpticalFlow | None = None
+    ) -> NDArray[np.float32]:
         # None, not an output array: DIS takes a same-sized flow array as its initial
         # estimate, and each call must not depend on the last. The stubs lack None.
-        flow = self._dis.calc(i0, i1, None)  # type: ignore[call-overload]
+        flow = (dis or self._dis).calc(i0, i1, None)  # type: ignore[call-overload]
         return np.asarray(flow, dtype=np.float32)
+
+    def estimate_crop(self, reference: Frame, moving: Frame, box: Box) -> FlowResult:
+        """Flow and rho of the crop ``box`` of both images, at ``crop_finest_scale``: the
+        backend sees only the crop, so the flow there can differ from the full frame's
+        near the crop's edge."""
+        return self._estimate(
+            np.ascontiguousarray(reference.image[box]),
+            np.ascontiguousarray(moving.image[box]),
+            self._crop_dis,
+        )
 
     def estimate_images(
         self, reference_image: NDArray[np.uint8], moving_image: NDArray[np.uint8]
     ) -> FlowResult:
         """As :meth:`estimate`, on bare (H, W) uint8 images."""
+        return self._estimate(reference_image, moving_image, self._dis)
+
+    def _estimate(
+        self,
+        reference_image: NDArray[np.uint8],
+        moving_image: NDArray[np.uint8],
+        dis: cv2.DISOpticalFlow,
+    ) -> FlowResult:
         ref = check_image("reference_image", reference_image)
         mov = check_image("moving_image", moving_image, ref.shape)
-        flow = self._calc(ref, mov)
+        flow = self._calc(ref, mov, dis)
         mode = self.config.uncertainty
         if mode == "forward_backward":
-            backward = self._calc(mov, ref)
+            backward = self._calc(mov, ref, dis)
             rho = _forward_backward_error(flow, backward)
         elif mode == "photometric":
             warped = warp_by_flow(mov, flow)
