@@ -11,6 +11,16 @@ A folder may hold ``results.jsonl.gz`` instead (``docs/results`` keeps the READM
 
 Prints one line per differing result and a summary; exits 1 if any result differs or
 the runs share no result.
+
+A change that is meant to change results is judged the same way, on the same trials:
+
+    python benchmarks/compare_results.py BEFORE_DIR AFTER_DIR --paired
+
+prints, for every sequence, method and flow noise the two runs share, the mean of
+(after - before) of IoU, DR_75 and nudges over the shared trials with its 95 % Student-t
+interval (:func:`nudgeseg.eval.report.paired_difference`), and how many trials rose,
+fell or stayed. Trials of one scene are much alike whichever code runs them, so this
+interval is far narrower than the two runs' own intervals side by side.
 """
 
 from __future__ import annotations
@@ -45,12 +55,45 @@ def load(folder: Path) -> dict[tuple[Any, ...], dict[str, Any]]:
     return out
 
 
+def paired(
+    a: dict[tuple[Any, ...], dict[str, Any]], b: dict[tuple[Any, ...], dict[str, Any]]
+) -> int:
+    """Print the paired differences ``b - a`` per (sequence, method, noise); 1 if none."""
+    from nudgeseg.eval.report import paired_difference
+
+    groups = sorted({(k[0], k[2], k[3]) for k in set(a) & set(b)}, key=str)
+    for seq, method, noise in groups:
+        cells = []
+        for field, scale, digits in (("iou", 1.0, 3), ("dr75", 100.0, 1), ("nudges", 1.0, 1)):
+            before, after = {}, {}
+            for src, dst in ((a, before), (b, after)):
+                for k, row in src.items():
+                    if (k[0], k[2], k[3]) == (seq, method, noise) and row.get(field) is not None:
+                        dst[k[1]] = float(row[field])
+            st, up, down = paired_difference(after, before)
+            mean = sum(before[t] for t in after if t in before) / max(st.n, 1)
+            cells.append(
+                f"{field} {mean * scale:.{digits}f} {st.mean * scale:+.{digits}f} "
+                f"± {st.ci * scale:.{digits}f}"
+                + (f" (up {up}, down {down})" if field == "iou" else "")
+            )
+        print(f"{seq:14s} {method:20s} {noise:6s} n={st.n:3d}  " + "  ".join(cells))
+    return 0 if groups else 1
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("before", type=Path)
     p.add_argument("after", type=Path)
+    p.add_argument(
+        "--paired",
+        action="store_true",
+        help="print paired differences (after - before) instead of checking identity",
+    )
     args = p.parse_args(argv)
     a, b = load(args.before), load(args.after)
+    if args.paired:
+        return paired(a, b)
     shared = sorted(set(a) & set(b), key=str)
     differ = 0
     for key in shared:

@@ -342,3 +342,31 @@ def test_anatomy_by_object_pools_each_kind_over_the_trials(tmp_path: Path) -> No
     shares = [dict(zip(OBJECT_CLASSES, map(float, r[5:]), strict=True)) for r in rows]
     assert shares[0]["well"] == 50.0 and shares[0]["partly"] == 50.0
     assert shares[1]["merged"] == 50.0 and shares[1]["toppled_or_lost"] == 50.0
+
+
+def test_paired_table_differences_the_same_trials(tmp_path: Path) -> None:
+    # random-policy minus nudgeseg, trial by trial: IoU -0.1, -0.3, +0.1 on trials 0-2;
+    # trial 3 has only a nudgeseg line and trial 2's random-policy nudges 7 against 4.
+    rf = ResultsFile(tmp_path / RESULTS_NAME)
+    rf.append(
+        [
+            _row("ycb", 0, "nudgeseg", 0.6),
+            _row("ycb", 1, "nudgeseg", 0.7),
+            _row("ycb", 2, "nudgeseg", 0.5),
+            _row("ycb", 3, "nudgeseg", 0.9),
+            _row("ycb", 0, "random-policy", 0.5, dr75=0.25),
+            _row("ycb", 1, "random-policy", 0.4, dr75=0.25),
+            _row("ycb", 2, "random-policy", 0.6, nudges=7, dr75=0.25),
+            _row("ycb", 1, "random-policy", 0.1, noise="A30"),  # noisy flow: left out
+            _row("rocks", 0, "random-policy", 0.3),  # no nudgeseg to pair with: no row
+        ]
+    )
+    md = write_report(tmp_path).markdown.read_text()
+    rows = _section_rows(md, "Paired against nudgeseg")
+    assert [r[:2] for r in rows] == [["YCB", "random-policy"]]
+    st = mean_ci([-0.1, -0.3, 0.1])
+    assert rows[0][2] == f"{st.mean:+.3f} ± {st.ci:.3f} (1 / 2)"
+    assert rows[0][3] == "-25.0 ± 0.0"  # DR_75 in points: 25 % against 50 % on each trial
+    nudges = mean_ci([0, 0, 3])
+    assert rows[0][4] == f"{nudges.mean:+.1f} ± {nudges.ci:.1f}"
+    assert rows[0][5] == "3"

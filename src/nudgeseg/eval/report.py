@@ -4,7 +4,8 @@
 writes
 
 - ``report.md``: Table I (sequences, N, N_avg), Table II (a)-(d) (IoU, DR_50, DR_75,
-  IoU_s) in the paper's layout, the ablations, Table III (flow noise), the UOIS measures
+  IoU_s) in the paper's layout, the ablations, every method paired against NudgeSeg on
+  the same trials (:func:`table_paired`), Table III (flow noise), the UOIS measures
   (overlap / boundary P, R, F and %75, as OCID / OSD evaluations report them), timings,
   failures, and the failure anatomy of active methods (:mod:`nudgeseg.eval.anatomy`: the
   share of objects in each class and of nudges in each outcome; left out when no result
@@ -415,6 +416,90 @@ def table_methods(res: _Results) -> Table:
             + "; ".join(f"{m}: {METHODS[m].description}" for m in res.methods if m in METHODS)
         ],
     )
+
+
+#: The method every other method is paired against in :func:`table_paired`.
+PAIRED_REFERENCE = "nudgeseg"
+#: The metrics of :func:`table_paired`: result field, column title, scale, digits.
+_PAIRED_METRICS = (
+    ("iou", "IoU", 1.0, 3),
+    ("dr75", "DR_75 (points)", 100.0, 1),
+    ("nudges", "nudges", 1.0, 1),
+)
+
+
+def _trial_values(res: _Results, seq: str, method: str, metric: str) -> dict[int, float]:
+    """``{trial: value}`` of one method's successful, noise-free trials of a sequence."""
+    out: dict[int, float] = {}
+    for r in res.ok:
+        if r["sequence"] == seq and r["method"] == method and r["noise"] == "none":
+            v = r.get(metric)
+            if v is not None and not math.isnan(float(v)):
+                out[int(r["trial"])] = float(v)
+    return out
+
+
+def paired_difference(a: dict[int, float], b: dict[int, float]) -> tuple[Stat, int, int]:
+    """The mean of ``a[t] - b[t]`` over the trials ``t`` both have, with its 95 % t
+    interval, and how many of those trials ``a`` is above and below ``b``."""
+    common = sorted(set(a) & set(b))
+    d = [a[t] - b[t] for t in common]
+    return mean_ci(d), sum(x > 0 for x in d), sum(x < 0 for x in d)
+
+
+def table_paired(res: _Results, reference: str = PAIRED_REFERENCE) -> Table | None:
+    """Every other method minus ``reference``, trial by trial on the same scenes.
+
+    Every method of a sequence runs on the same scenes (the same seeds), so the
+    difference of two methods on each scene takes out how hard the scene is, which is
+    most of the spread between trials: a paired interval is much narrower than the two
+    methods' own intervals side by side, and says whether a difference is more than
+    chance. ``None`` when no sequence has the reference and another method.
+    """
+    rows = []
+    for s in res.sequences:
+        if not res.has(s, reference):
+            continue
+        ref = {m: _trial_values(res, s, reference, m) for m, _, _, _ in _PAIRED_METRICS}
+        for m in res.methods:
+            if m == reference or not res.has(s, m):
+                continue
+            cells, n = [], 0
+            for metric, _, scale, digits in _PAIRED_METRICS:
+                other = _trial_values(res, s, m, metric)
+                stat, above, below = paired_difference(other, ref[metric])
+                n = max(n, stat.n)
+                cell = _signed(stat, scale=scale, digits=digits)
+                if metric == "iou":
+                    cell += f" ({above} / {below})"
+                cells.append(cell)
+            rows.append([_paper_seq_name(s), m, *cells, str(n)])
+    if not rows:
+        return None
+    return Table(
+        f"Paired against {reference}: method minus {reference} on the same trials",
+        ["Sequence", "Method"]
+        + [t + (" (above / below)" if k == "iou" else "") for k, t, _, _ in _PAIRED_METRICS]
+        + ["trials"],
+        rows,
+        [
+            f"Mean over the trials both methods finished of (method - {reference}) on the "
+            "same scene, ± the half-width of its 95 % Student-t interval; an interval "
+            f"that excludes 0 is a difference beyond chance. In brackets: trials where "
+            f"the method's IoU is above / below {reference}'s. Passive methods' nudges "
+            "are those before the frame they kept.",
+        ],
+    )
+
+
+def _signed(stat: Stat, *, scale: float, digits: int) -> str:
+    """``"+0.012 ± 0.020"``; ``"–"`` without trials."""
+    if stat.n == 0 or math.isnan(stat.mean):
+        return "–"
+    m = f"{stat.mean * scale:+.{digits}f}"
+    if stat.n < 2 or math.isnan(stat.ci):
+        return m
+    return f"{m} ± {stat.ci * scale:.{digits}f}"
 
 
 def _noise_columns(res: _Results, seq: str) -> list[str]:
@@ -912,6 +997,7 @@ def write_report(run_dir: str | Path, *, gallery_limit: int | None = None) -> Re
     res = _Results(rows)
 
     tables: list[Table | None] = [table_i(res), *table_ii(res), table_methods(res)]
+    tables.append(table_paired(res))
     tables += [table_iii(res, s) for s in noise_sequences(res)]
     tables += [table_uois(res), table_timing(res), table_failures(res)]
     shown = [t for t in tables if t is not None]
