@@ -13,8 +13,9 @@ defaults), and the script prints the paired difference, ``--set`` minus ``--agai
 of IoU, DR_75 and nudges: the mean over the seeds with its 95 % Student-t interval, and
 how many trials came out the same. Pairing takes out how hard each scene is, which is
 most of the spread between trials; what is left is the change itself and the noise of
-trajectories that part ways after a changed decision (about +-0.01-0.02 IoU over 30
-seeds of the same sequence).
+trajectories that part ways after a changed decision: the 95 % half-width of a paired
+mean difference is about +-0.04 IoU over 30 seeds and +-0.02-0.03 over 100
+(docs/issue10.md, "Level 0 in the active step too"), so a small change needs 60-100 seeds.
 """
 
 from __future__ import annotations
