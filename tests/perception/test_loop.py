@@ -11,7 +11,6 @@ import pytest
 from fake_robot import FakeRobot
 
 import nudgeseg.perception as perception
-from nudgeseg.perception.checks import MIN_OBJECT_AREA_PX
 from nudgeseg.perception.cluster import MotionSegmentation
 from nudgeseg.perception.flow import DISConfig, DISFlow, FlowResult
 from nudgeseg.perception.loop import LoopHooks, NudgeSegConfig, NudgeSegResult, run_nudgeseg
@@ -36,9 +35,6 @@ FAKE_CONFIG = NudgeSegConfig(
     first_nudge_distance_m=0.012,
     policy=PolicyConfig(distance_m=0.012, boundary_offset_px=4.0),
     max_nudges=15,
-    # The scripted scenes below were laid out for the functions' smallest object (their
-    # squares' slivers and corners fall under it); the method's own default is half.
-    min_object_area_px=MIN_OBJECT_AREA_PX,
 )
 
 

@@ -144,17 +144,9 @@ class NudgeSegConfig:
     # stands on another starts on the top of that support, heights triangulated from the
     # active step's camera move; {"support.enabled": true} turns it on.
     support: SupportConfig = field(default_factory=SupportConfig)
-    # The smallest object, pixels: smaller clusters, segments and split-off parts go,
-    # smaller segments are not nudged. Half of nudgeseg.perception.checks'
-    # MIN_OBJECT_AREA_PX (800, the default of the functions that take it): ycb-more's
-    # marker shows 300-1000 px and its clamp 500-1300 px, so at 800 their clusters were
-    # dropped (moved but never segmented) or left to a neighbour's segment. Tuning seeds,
-    # IoU paired 400 minus 800 with its 95 % interval: ycb-more 0-49 +0.075 +- 0.039
-    # (DR50 71 %), Rocks 0-59 +0.026 +- 0.024, GrassMoss 0-59 +0.007 +- 0.030, YCB 0-29
-    # -0.013 +- 0.037 and 30-59 +0.030 +- 0.051, YCB-attached 0-29 +0.016 +- 0.033; it
-    # costs nudges: +1.6 (Rocks), +1.5 (GrassMoss), +0.4 / +1.0 (YCB), +0.1 (YCB-attached)
-    # (docs/issue10.md, "The smallest segment").
-    min_object_area_px: int = MIN_OBJECT_AREA_PX // 2
+    # The smallest object, pixels (see nudgeseg.perception.checks.MIN_OBJECT_AREA_PX):
+    # smaller clusters, segments and split-off parts go, smaller segments are not nudged.
+    min_object_area_px: int = MIN_OBJECT_AREA_PX
     # Active-step camera motion, camera frame (x right, y down, z forward), metres.
     camera_translation_m: tuple[float, float, float] = (0.03, 0.0, 0.0)
     # Addition (None = off, as printed: the paper moves the camera by a fixed amount it

@@ -62,9 +62,8 @@ class TerminationConfig:
     explore_unexplained: bool = True
     unexplained_gap_px: int = 6  # segments are grown this much before they are removed, px
     unexplained_open_radius_px: int = 7  # opening that removes slivers between them, px
-    # Smallest unexplained region worth a nudge, px (the loop's smallest segment,
-    # NudgeSegConfig.min_object_area_px, was 800 too until it was halved; this stayed
-    # at 800, which is what that change was measured with). At 1500 px the thin
+    # Smallest unexplained region worth a nudge, px: the smallest object the loop keeps
+    # (NudgeSegConfig.min_object_area_px; change both together). At 1500 px the thin
     # and small objects of ycb-more (a clamp of 1100 px, a screwdriver of 1600 px seen
     # partly) were never pushed; at 800, tuning seeds 0-29 (IoU): ycb-more 0.403 ->
     # 0.432 (never moved in the pile 9.4 -> 4.2 % of the objects), Rocks 0.772 ->
