@@ -156,7 +156,7 @@ def _print_paired(rows: list[tuple], base: list[tuple], variant: str, against: s
     from scipy import stats
 
     print(f"PAIRED {variant} minus {against} ({len(rows)} seeds)")
-    for name, col in (("iou", 1), ("dr75", 3), ("nudges", 7)):
+    for name, col in (("iou", 1), ("dr50", 2), ("dr75", 3), ("nudges", 7)):
         a = np.array([r[col] for r in rows], dtype=float)
         b = np.array([r[col] for r in base], dtype=float)
         ok = np.isfinite(a) & np.isfinite(b)

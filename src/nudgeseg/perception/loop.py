@@ -146,6 +146,9 @@ class NudgeSegConfig:
     support: SupportConfig = field(default_factory=SupportConfig)
     # The smallest object, pixels (see nudgeseg.perception.checks.MIN_OBJECT_AREA_PX):
     # smaller clusters, segments and split-off parts go, smaller segments are not nudged.
+    # For thin objects use 400: ycb-more's DR50 61 -> 73 % on the evaluation trials, but
+    # YCB-attached's DR75 71 -> 59 % and +1-2 nudges on Rocks and GrassMoss, so not the
+    # default (docs/issue10.md, "The smallest segment").
     min_object_area_px: int = MIN_OBJECT_AREA_PX
     # Active-step camera motion, camera frame (x right, y down, z forward), metres.
     camera_translation_m: tuple[float, float, float] = (0.03, 0.0, 0.0)
