@@ -155,11 +155,12 @@ class Stat:
     mean: float  # NaN when n == 0
     ci: float  # half-width of the 95 % CI; NaN when n < 2
 
-    def format(self, *, scale: float = 1.0, digits: int = 2) -> str:
-        """``"0.82 ± 0.03"``, ``"0.82"`` (n = 1) or ``"–"`` (n = 0)."""
+    def format(self, *, scale: float = 1.0, digits: int = 2, signed: bool = False) -> str:
+        """``"0.82 ± 0.03"``, ``"0.82"`` (n = 1) or ``"–"`` (n = 0); with ``signed`` the
+        mean carries its sign (``"+0.012 ± 0.020"``, for differences)."""
         if self.n == 0 or math.isnan(self.mean):
             return "–"
-        m = f"{self.mean * scale:.{digits}f}"
+        m = f"{self.mean * scale:{'+' if signed else ''}.{digits}f}"
         if self.n < 2 or math.isnan(self.ci):
             return m
         return f"{m} ± {self.ci * scale:.{digits}f}"
@@ -469,7 +470,7 @@ def table_paired(res: _Results, reference: str = PAIRED_REFERENCE) -> Table | No
                 other = _trial_values(res, s, m, metric)
                 stat, above, below = paired_difference(other, ref[metric])
                 n = max(n, stat.n)
-                cell = _signed(stat, scale=scale, digits=digits)
+                cell = stat.format(scale=scale, digits=digits, signed=True)
                 if metric == "iou":
                     cell += f" ({above} / {below})"
                 cells.append(cell)
@@ -490,16 +491,6 @@ def table_paired(res: _Results, reference: str = PAIRED_REFERENCE) -> Table | No
             "are those before the frame they kept.",
         ],
     )
-
-
-def _signed(stat: Stat, *, scale: float, digits: int) -> str:
-    """``"+0.012 ± 0.020"``; ``"–"`` without trials."""
-    if stat.n == 0 or math.isnan(stat.mean):
-        return "–"
-    m = f"{stat.mean * scale:+.{digits}f}"
-    if stat.n < 2 or math.isnan(stat.ci):
-        return m
-    return f"{m} ± {stat.ci * scale:.{digits}f}"
 
 
 def _noise_columns(res: _Results, seq: str) -> list[str]:
