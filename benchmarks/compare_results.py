@@ -61,24 +61,32 @@ def paired(
     """Print the paired differences ``b - a`` per (sequence, method, noise); 1 if none."""
     from nudgeseg.eval.report import paired_difference
 
-    groups = sorted({(k[0], k[2], k[3]) for k in set(a) & set(b)}, key=str)
-    for seq, method, noise in groups:
-        cells = []
+    def by_group(run: dict[tuple[Any, ...], dict[str, Any]]) -> dict[tuple[Any, ...], dict]:
+        groups: dict[tuple[Any, ...], dict] = {}
+        for (seq, trial, method, noise), row in run.items():
+            groups.setdefault((seq, method, noise), {})[trial] = row
+        return groups
+
+    ga, gb = by_group(a), by_group(b)
+    shared = sorted(set(ga) & set(gb), key=str)
+    for group in shared:
+        cells, n = [], 0
         for field, scale, digits in (("iou", 1.0, 3), ("dr75", 100.0, 1), ("nudges", 1.0, 1)):
-            before, after = {}, {}
-            for src, dst in ((a, before), (b, after)):
-                for k, row in src.items():
-                    if (k[0], k[2], k[3]) == (seq, method, noise) and row.get(field) is not None:
-                        dst[k[1]] = float(row[field])
+            before, after = (
+                {t: float(r[field]) for t, r in g[group].items() if r.get(field) is not None}
+                for g in (ga, gb)
+            )
             st, up, down = paired_difference(after, before)
+            n = st.n
             mean = sum(before[t] for t in after if t in before) / max(st.n, 1)
             cells.append(
-                f"{field} {mean * scale:.{digits}f} {st.mean * scale:+.{digits}f} "
-                f"± {st.ci * scale:.{digits}f}"
+                f"{field} {mean * scale:.{digits}f} "
+                + st.format(scale=scale, digits=digits, signed=True)
                 + (f" (up {up}, down {down})" if field == "iou" else "")
             )
-        print(f"{seq:14s} {method:20s} {noise:6s} n={st.n:3d}  " + "  ".join(cells))
-    return 0 if groups else 1
+        seq, method, noise = group
+        print(f"{seq:14s} {method:20s} {noise:6s} n={n:3d}  " + "  ".join(cells))
+    return 0 if shared else 1
 
 
 def main(argv: list[str] | None = None) -> int:
