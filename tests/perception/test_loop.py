@@ -11,6 +11,7 @@ import pytest
 from fake_robot import FakeRobot
 
 import nudgeseg.perception as perception
+from nudgeseg.perception.checks import MIN_OBJECT_AREA_PX
 from nudgeseg.perception.cluster import MotionSegmentation
 from nudgeseg.perception.flow import DISConfig, DISFlow, FlowResult
 from nudgeseg.perception.loop import LoopHooks, NudgeSegConfig, NudgeSegResult, run_nudgeseg
@@ -35,6 +36,9 @@ FAKE_CONFIG = NudgeSegConfig(
     first_nudge_distance_m=0.012,
     policy=PolicyConfig(distance_m=0.012, boundary_offset_px=4.0),
     max_nudges=15,
+    # The scripted scenes below were laid out for the functions' smallest object (their
+    # squares' slivers and corners fall under it); the method's own default is half.
+    min_object_area_px=MIN_OBJECT_AREA_PX,
 )
 
 
@@ -269,6 +273,41 @@ def test_a_split_on_verification_sends_the_loop_back_to_nudging() -> None:
     assert [e.action for e in res.history.at(2)] == ["updated", "split"]
 
 
+def test_a_split_off_part_below_the_smallest_nudged_segment_does_not_reopen_the_search() -> None:
+    """A verification push cuts a 600 px part off a segment. The part is kept either way
+    (the smallest segment is 400 px). By default that is a split and the loop goes back
+    to nudging; with min_nudged_area_px 800 the part is below the smallest nudged
+    segment, so the push confirms the segment and the run is verified."""
+    a = np.zeros((240, 320), bool)
+    c = np.zeros((240, 320), bool)
+    a[80:120, 120:160] = True  # 1600 px
+    c[80:120, 160:175] = True  # 600 px
+    script = [lab(a | c), lab(a | c), lab(a, c)]
+    base = dataclasses.replace(SCRIPTED, min_object_area_px=400).without(*WITHOUT_BELIEF)
+    runs = {
+        small: run_nudgeseg(
+            FakeRobot(n_blobs=2, seed=0),
+            _ZeroFlow(),
+            config=dataclasses.replace(base, min_nudged_area_px=small, max_nudges=5),
+            segmenter=_Scripted(lambda n: script[min(n, len(script)) - 1]),
+        )
+        for small in (None, 800)
+    }
+    default = runs[None]
+    assert [s.kind for s in default.steps[:4]] == [
+        "active",
+        "interactive",
+        "verification",
+        "interactive",
+    ]
+    assert default.steps[2].split
+    small = runs[800]
+    assert [s.kind for s in small.steps] == ["active", "interactive", "verification"]
+    assert not small.steps[2].split
+    assert small.termination == "verified"
+    assert mean_iou(small.labels, lab(a, c)) == 1.0
+
+
 def test_loop_stops_at_the_nudge_budget() -> None:
     res = run_nudgeseg(
         FakeRobot(n_blobs=3, seed=0),
@@ -309,6 +348,8 @@ def test_bad_config_names_the_field() -> None:
         NudgeSegConfig(camera_translation_m=(0.0, 0.0, 0.0))
     with pytest.raises(ValueError, match="roi_margin_px"):
         NudgeSegConfig(roi_margin_px=-1)
+    with pytest.raises(ValueError, match="min_nudged_area_px.*0"):
+        NudgeSegConfig(min_nudged_area_px=0)
 
 
 def test_perception_imports_no_simulator_files_or_argparse() -> None:

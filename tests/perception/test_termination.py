@@ -107,6 +107,23 @@ def test_convergence_compares_with_the_hypothesis_n_steps_back_carried_forward()
         ConvergenceWindow(0)
 
 
+def test_segments_below_the_windows_smallest_area_do_not_hold_up_convergence() -> None:
+    """A 300 px segment that appears between two hypotheses halves their mean IoU (one
+    of two segments unmatched); with min_area_px 400 only the large one is compared."""
+    a = np.zeros((H, W), np.uint16)
+    a[20:60, 20:80] = 1  # 2400 px
+    b = a.copy()
+    b[80:95, 120:140] = 2  # 300 px, new
+    zero = np.zeros((H, W, 2), np.float32)
+    for min_area, change in ((1, 0.5), (400, 0.0)):
+        window = ConvergenceWindow(1, min_area_px=min_area)
+        assert np.isnan(window.push(a))
+        window.carry(zero)
+        assert window.push(b) == pytest.approx(change, abs=1e-9)
+    with pytest.raises(ValueError, match="min_area_px must be >= 1, got 0"):
+        ConvergenceWindow(1, min_area_px=0)
+
+
 def test_the_window_carried_by_a_crop_moves_the_crop_and_keeps_its_records() -> None:
     a = np.zeros((H, W), np.uint16)
     a[20:60, 20:60] = 1

@@ -28,8 +28,8 @@ __all__ = [
 #: its flow over this much of the pile lost an object's worth. The rocks and grass
 #: objects show >= ~1100 px at 800 x 600 (10th percentile); fragments of flow noise are
 #: smaller, and each one kept costs a whole object's IoU when it holds its match. The
-#: method's value is :attr:`nudgeseg.perception.loop.NudgeSegConfig.min_object_area_px`;
-#: this is the default of the functions that take it.
+#: method's value is :attr:`nudgeseg.perception.loop.NudgeSegConfig.min_object_area_px`
+#: (half of this, for thin objects); this is the default of the functions that take it.
 MIN_OBJECT_AREA_PX = 800
 
 

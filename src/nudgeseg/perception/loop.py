@@ -47,7 +47,7 @@ from __future__ import annotations
 import dataclasses
 import inspect
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -65,6 +65,7 @@ from nudgeseg.perception.masks import (
     MaskConfig,
     MotionEvidence,
     Refinement,
+    SegmentEvent,
     SegmentHistory,
     forward_map,
     labels_present,
@@ -144,12 +145,27 @@ class NudgeSegConfig:
     # stands on another starts on the top of that support, heights triangulated from the
     # active step's camera move; {"support.enabled": true} turns it on.
     support: SupportConfig = field(default_factory=SupportConfig)
-    # The smallest object, pixels (see nudgeseg.perception.checks.MIN_OBJECT_AREA_PX):
-    # smaller clusters, segments and split-off parts go, smaller segments are not nudged.
-    # For thin objects use 400: ycb-more's DR50 61 -> 73 % on the evaluation trials, but
-    # YCB-attached's DR75 71 -> 59 % and +1-2 nudges on Rocks and GrassMoss, so not the
-    # default (docs/issue10.md, "The smallest segment").
-    min_object_area_px: int = MIN_OBJECT_AREA_PX
+    # The smallest object, pixels: smaller clusters, segments and split-off parts go,
+    # smaller segments are not nudged. Half of nudgeseg.perception.checks'
+    # MIN_OBJECT_AREA_PX (800, the default of the functions that take it): ycb-more's
+    # marker shows 300-1000 px and its clamp 500-1300 px, so at 800 their clusters were
+    # dropped (moved but never segmented) or left to a neighbour's segment. Tuning seeds,
+    # IoU paired 400 minus 800 with its 95 % interval: ycb-more 0-49 +0.075 +- 0.039
+    # (DR50 62 -> 71 %), Rocks 0-59 +0.026 +- 0.024, GrassMoss 0-59 +0.007 +- 0.030,
+    # YCB 0-29 -0.013 +- 0.037 and 30-59 +0.030 +- 0.051, YCB-attached 0-29
+    # +0.016 +- 0.033 and 30-89 +0.033 +- 0.036; it costs nudges: +1.6 (Rocks), +1.5
+    # (GrassMoss), +0.4 / +1.0 (YCB), +0.1 / +0.9 (YCB-attached), +0.9 (ycb-more)
+    # (docs/issue10.md, "The smallest segment").
+    min_object_area_px: int = MIN_OBJECT_AREA_PX // 2
+    # The smallest segment the policy and verification push, the smallest part whose
+    # appearance in a verification push reopens the search, and the smallest segment
+    # the convergence test compares, pixels (None: min_object_area_px, every kept
+    # segment). Off by default. With 800 the segments of 400-800 px are kept but left
+    # alone: on ycb-more 0-49 it keeps most of the gain of 400 (IoU +0.068 +- 0.038
+    # against 800) without its extra nudges (-0.04 +- 0.63), but on GrassMoss 0-59 it
+    # lost DR75 (-7.6 +- 6.1 points against 800): pieces of a clump that no push tests
+    # stay pieces. An option for object sets of thin objects.
+    min_nudged_area_px: int | None = None
     # Active-step camera motion, camera frame (x right, y down, z forward), metres.
     camera_translation_m: tuple[float, float, float] = (0.03, 0.0, 0.0)
     # Addition (None = off, as printed: the paper moves the camera by a fixed amount it
@@ -203,6 +219,14 @@ class NudgeSegConfig:
     single_large_nudge: bool = False  # ablation (0-MMS regime): one large nudge, no repeats
     large_nudge_distance_m: float = 0.05  # push length in single_large_nudge mode, metres
 
+    @property
+    def nudged_area_px(self) -> int:
+        """The smallest segment the policy nudges (``min_nudged_area_px`` or, if None,
+        ``min_object_area_px``)."""
+        if self.min_nudged_area_px is None:
+            return self.min_object_area_px
+        return self.min_nudged_area_px
+
     @classmethod
     def paper(cls) -> NudgeSegConfig:
         """The method as printed: every addition of :data:`ADDITIONS` switched off.
@@ -251,6 +275,9 @@ class NudgeSegConfig:
             value = getattr(self, name)
             if value is not None and value < 0:
                 raise ValueError(f"{name} must be >= 0, got {value}")
+        small = self.min_nudged_area_px
+        if small is not None and small < 1:
+            raise ValueError(f"min_nudged_area_px must be >= 1 or None, got {small}")
         if self.max_nudges < 1:
             raise ValueError(f"max_nudges must be >= 1, got {self.max_nudges}")
 
@@ -631,7 +658,10 @@ class _Run:
         self.hypotheses: list[NDArray[np.uint16]] = []
         self.frames: list[Frame] = []
         self.history = SegmentHistory()
-        self.window = ConvergenceWindow(config.termination.n_compare)
+        # Segments below the smallest nudged one do not hold up convergence either.
+        self.window = ConvergenceWindow(
+            config.termination.n_compare, min_area_px=config.min_nudged_area_px or 1
+        )
         # Which segments of the latest hypothesis were seen to move differently.
         self.evidence = MotionEvidence()
         # The active step's pile; its hull C({O}) carried along to the latest frame, plus
@@ -924,7 +954,7 @@ class _Run:
             contact=contact,
             lost=lost_mask,
             lost_px=lost_px if self.cfg.termination.resume_on_lost_flow else 0,
-            min_area_px=self.cfg.min_object_area_px,
+            min_area_px=self.cfg.nudged_area_px,
             previous=propagated,
             target=nudge.label,
             independent=self._independent(refinement.labels),
@@ -952,7 +982,7 @@ class _Run:
                     for part in stacked_parts(
                         self.labels,
                         self.belief.heights,
-                        min_area_px=self.cfg.min_object_area_px,
+                        min_area_px=self.cfg.nudged_area_px,
                         towards=np.array([pu.mean(), pv.mean()]) if pu.size else None,
                         config=sc,
                     )
@@ -1000,11 +1030,17 @@ class _Run:
     def _incomplete(self, p: _Perceived) -> bool:
         """Whether a verification push showed the hypothesis incomplete (Sec. II-C)."""
         return verification_incomplete(
-            p.refinement.events,
+            self._object_sized(p.refinement.events),
             p.lost_px,
-            min_area_px=self.cfg.min_object_area_px,
+            min_area_px=self.cfg.nudged_area_px,
             config=self.cfg.termination,
         )
+
+    def _object_sized(self, events: Sequence[SegmentEvent]) -> list[SegmentEvent]:
+        """``events`` without the segments below ``min_nudged_area_px`` (all if None):
+        a part smaller than the smallest nudged segment does not reopen the search."""
+        small = self.cfg.min_nudged_area_px
+        return list(events) if small is None else [e for e in events if e.area >= small]
 
     # ---------------------------------------------------------------- the phases
 
@@ -1083,7 +1119,7 @@ class _Run:
                 self.last.policy_valid,
                 self.pile_estimate,
                 len(self.steps),
-                self.cfg.min_object_area_px,
+                self.cfg.nudged_area_px,
                 belief=self.belief,
                 unexplored=tuple(self._unexplored()),
                 pile_mask=self.pile,
@@ -1193,6 +1229,11 @@ class _Run:
         left unconfirmed is pushed again."""
         offset = self.cfg.policy.boundary_offset_px
         pending = [e.label for e in self.history.at(self.steps[-1].index)]
+        if self.cfg.min_nudged_area_px is not None:
+            # Segments below the smallest nudged one are not pushed for their own sake.
+            areas = np.bincount(self.labels.ravel())
+            small = self.cfg.min_nudged_area_px
+            pending = [q for q in pending if q < areas.size and areas[q] >= small]
         tc = self.cfg.termination
         belief = self.belief if tc.use_belief else None
         if belief is not None and tc.skip_confirmed:
@@ -1231,7 +1272,8 @@ class _Run:
             )
 
             def split(p: _Perceived, target: int = target) -> bool:
-                return len([e for e in p.refinement.events if target in e.parents]) > 1
+                events = self._object_sized(p.refinement.events)
+                return len([e for e in events if target in e.parents]) > 1
 
             p, record = self.step(nudge, split_of=split)
             if record.split or self._incomplete(p):

@@ -62,8 +62,9 @@ class TerminationConfig:
     explore_unexplained: bool = True
     unexplained_gap_px: int = 6  # segments are grown this much before they are removed, px
     unexplained_open_radius_px: int = 7  # opening that removes slivers between them, px
-    # Smallest unexplained region worth a nudge, px: the smallest object the loop keeps
-    # (NudgeSegConfig.min_object_area_px; change both together). At 1500 px the thin
+    # Smallest unexplained region worth a nudge, px (the loop's smallest segment,
+    # NudgeSegConfig.min_object_area_px, was 800 too until it was halved; this stayed
+    # at 800, which is what that change was measured with). At 1500 px the thin
     # and small objects of ycb-more (a clamp of 1100 px, a screwdriver of 1600 px seen
     # partly) were never pushed; at 800, tuning seeds 0-29 (IoU): ycb-more 0.403 ->
     # 0.432 (never moved in the pile 9.4 -> 4.2 % of the objects), Rocks 0.772 ->
@@ -131,13 +132,17 @@ class ConvergenceWindow:
 
     :meth:`push` adds ``H_{i+n}`` and returns ``1 - meanIoU(H_i, H_{i+n})`` (NaN until
     ``n + 1`` hypotheses are in), ``H_i`` warped forward by every nudge since, so that
-    both live in the same pixel grid.
+    both live in the same pixel grid. Segments smaller than ``min_area_px`` in either
+    hypothesis are left out of that comparison (1: none is).
     """
 
-    def __init__(self, n: int) -> None:
+    def __init__(self, n: int, *, min_area_px: int = 1) -> None:
         if n < 1:
             raise ValueError(f"n must be >= 1, got {n}")
+        if min_area_px < 1:
+            raise ValueError(f"min_area_px must be >= 1, got {min_area_px}")
         self.n = n
+        self.min_area_px = min_area_px
         self.hypotheses: list[NDArray[np.uint16]] = []
 
     def carry(
@@ -181,7 +186,10 @@ class ConvergenceWindow:
         self.hypotheses = [*self.hypotheses, labels][-(self.n + 1) :]
         if len(self.hypotheses) < self.n + 1:
             return float("nan")
-        return 1.0 - mean_iou(self.hypotheses[0], labels)
+        old, new = self.hypotheses[0], labels
+        if self.min_area_px > 1:
+            old, new = _without_small(old, self.min_area_px), _without_small(new, self.min_area_px)
+        return 1.0 - mean_iou(old, new)
 
     def restart(self, labels: NDArray[np.uint16]) -> None:
         """Start over from ``labels`` (after a split sent the loop back to nudging)."""
@@ -199,6 +207,13 @@ def lost_area(lost: NDArray[np.bool_], *label_images: NDArray[np.uint16], margin
     if not rest.any():
         return 0
     return int(np.count_nonzero(open_mask(rest, margin_px // 2)))
+
+
+def _without_small(labels: NDArray[np.uint16], min_area_px: int) -> NDArray[np.uint16]:
+    """``labels`` with its segments smaller than ``min_area_px`` set to background."""
+    small = np.bincount(labels.ravel()) < min_area_px
+    small[0] = False
+    return np.where(small[labels], 0, labels).astype(np.uint16) if small.any() else labels
 
 
 def verification_incomplete(
