@@ -10,11 +10,12 @@ import nudgeseg  # noqa: F401  (before numpy: pins OpenBLAS's kernels, nudgeseg/
 
 # isort: split
 import argparse
+import dataclasses
 import multiprocessing as mp
 import os
 from collections.abc import Callable, Iterable
 from concurrent.futures import ProcessPoolExecutor
-from typing import TypeVar
+from typing import Any, TypeVar
 
 _J = TypeVar("_J")
 _R = TypeVar("_R")
@@ -36,6 +37,24 @@ def parse_seeds(text: str) -> list[int]:
     if max(seeds) >= 1000:
         raise SystemExit("seeds >= 1000 are evaluation seeds; tune on seeds < 100")
     return seeds
+
+
+def config_with(overrides: dict[str, Any]):  # noqa: ANN201
+    """The default ``NudgeSegConfig`` with ``overrides``: keys are its fields or
+    ``"component.field"`` (e.g. ``"policy.distance_m"``)."""
+    from nudgeseg.perception.loop import NudgeSegConfig
+
+    cfg = NudgeSegConfig()
+    nested: dict[str, dict[str, Any]] = {}
+    for key, value in overrides.items():
+        if "." in key:
+            comp, name = key.split(".", 1)
+            nested.setdefault(comp, {})[name] = value
+        else:
+            cfg = dataclasses.replace(cfg, **{key: value})
+    for comp, kv in nested.items():
+        cfg = dataclasses.replace(cfg, **{comp: dataclasses.replace(getattr(cfg, comp), **kv)})
+    return cfg
 
 
 def map_trials(fn: Callable[[_J], _R], jobs: Iterable[_J], workers: int) -> list[_R]:

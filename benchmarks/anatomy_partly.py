@@ -17,8 +17,13 @@ segment that still runs onto a neighbour after one of the two moved alone is a f
 of perception or Algorithm 1, one whose pair never moved apart is one of the policy.
 Ground truth is read here, in the evaluation layer, only to explain the failures.
 
+Each row also says whether the object is a glued group (``glued``; YCB-attached and
+GrassMoss glue pairs), and the summary is given for glued groups and single objects
+apart. ``--set`` takes config overrides as ``tune_nudgeseg.py`` does.
+
     python benchmarks/anatomy_partly.py --objects ycb --seeds 0-29 \
-        --ycb-dir ../shared/data/ycb [--workers 2] [--without snap-edges]
+        --ycb-dir ../shared/data/ycb [--workers 2] [--without snap-edges] \
+        [--set '{"min_object_area_px": 800}']
 """
 
 from __future__ import annotations
@@ -26,11 +31,12 @@ from __future__ import annotations
 import nudgeseg  # noqa: F401  (before numpy: pins OpenBLAS's kernels, nudgeseg/_process.py)
 
 # isort: split
+import json
 import os
 from typing import Any
 
 import numpy as np
-from _tuning import map_trials, parse_seeds, trial_arguments, without
+from _tuning import config_with, map_trials, parse_seeds, trial_arguments, without
 
 #: IoU range of the anatomy's "partly" class (DR_50's and DR_75's thresholds).
 _PARTLY = (0.5, 0.75)
@@ -49,13 +55,14 @@ def _best_segment(lab: Any, obj: Any) -> tuple[int, float]:
     return best, best_iou
 
 
-def _one(job: tuple[str, int, str | None, tuple[str, ...], int]) -> list[dict[str, Any]]:
-    objects, seed, ycb_dir, off, min_bleed = job
+def _one(
+    job: tuple[str, int, str | None, tuple[str, ...], int, str],
+) -> list[dict[str, Any]]:
+    objects, seed, ycb_dir, off, min_bleed, overrides = job
     os.environ.setdefault("MUJOCO_GL", "egl")
     from nudgeseg.eval.trial import TrialSpec, run_trial
-    from nudgeseg.perception.loop import NudgeSegConfig
 
-    config = NudgeSegConfig().without(*off)
+    config = config_with(json.loads(overrides)).without(*off)
     o = run_trial(TrialSpec(objects=objects, seed=seed, ycb_dir=ycb_dir, method=config))
     assert o.anatomy is not None
     moved = [set(n["moved"]) for n in o.anatomy.to_dict()["per_nudge"]]
@@ -79,6 +86,7 @@ def _one(job: tuple[str, int, str | None, tuple[str, ...], int]) -> list[dict[st
         row = {
             "seed": seed,
             "a": int(a),
+            "glued": bool(o.glued[int(a) - 1]),
             "iou": iou,
             "area": int(obj.sum()),
             "missed_bg": int((missed & (lab == 0)).sum()),
@@ -109,26 +117,35 @@ def main() -> None:
     ap.add_argument(
         "--min-bleed-px", type=int, default=300, help="least pixels on a neighbour to report it"
     )
+    ap.add_argument("--set", default="{}", help="JSON config overrides, as tune_nudgeseg.py")
     args = ap.parse_args()
     off = without(args)
     seeds = parse_seeds(args.seeds)
-    jobs = [(args.objects, s, args.ycb_dir, off, args.min_bleed_px) for s in seeds]
+    jobs = [(args.objects, s, args.ycb_dir, off, args.min_bleed_px, args.set) for s in seeds]
     rows = [r for trial in map_trials(_one, jobs, args.workers) for r in trial]
     keys = ("missed_bg", "missed_split", "missed_stolen", "extra_table", "extra_objects")
-    head = "seed  a   iou  area " + " ".join(f"{k:>13s}" for k in keys)
+    head = "seed  a glued  iou  area " + " ".join(f"{k:>13s}" for k in keys)
     print(head + "   b bleed both a_alone b_alone")
     for r in rows:
-        line = f"{r['seed']:4d} {r['a']:2d} {r['iou']:.2f} {r['area']:5d} "
+        line = f"{r['seed']:4d} {r['a']:2d} {'yes' if r['glued'] else 'no':>5s}"
+        line += f" {r['iou']:.2f} {r['area']:5d} "
         line += " ".join(f"{r[k]:13d}" for k in keys)
         if r["b"]:
             line += f"  {r['b']:2d} {r['bleed']:5d} {r['both']:4d}"
             line += f" {r['a_alone']:7d} {r['b_alone']:7d}"
         print(line)
-    area = max(sum(r["area"] for r in rows), 1)
-    print(
-        f"{len(rows)} partly objects, {area} px; as a share of their pixels: "
-        + ", ".join(f"{k} {sum(r[k] for r in rows) / area:.1%}" for k in keys)
-    )
+    groups = [("", rows)]
+    if any(r["glued"] for r in rows):
+        groups += [
+            (" glued", [r for r in rows if r["glued"]]),
+            (" single", [r for r in rows if not r["glued"]]),
+        ]
+    for name, group in groups:
+        area = max(sum(r["area"] for r in group), 1)
+        print(
+            f"{len(group)}{name} partly objects, {area} px; as a share of their pixels: "
+            + ", ".join(f"{k} {sum(r[k] for r in group) / area:.1%}" for k in keys)
+        )
     bled = [r for r in rows if r["b"]]
     never = sum(r["a_alone"] == 0 and r["b_alone"] == 0 for r in bled)
     still = len(bled) - never

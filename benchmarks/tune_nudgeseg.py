@@ -24,31 +24,13 @@ import nudgeseg  # noqa: F401  (before numpy: pins OpenBLAS's kernels, nudgeseg/
 
 # isort: split
 import argparse
-import dataclasses
 import json
 import os
 import time
 from collections import Counter
-from typing import Any
 
 import numpy as np
-from _tuning import map_trials, parse_seeds
-
-
-def _config(overrides: dict[str, Any]):  # noqa: ANN202
-    from nudgeseg.perception.loop import NudgeSegConfig
-
-    cfg = NudgeSegConfig()
-    nested: dict[str, dict[str, Any]] = {}
-    for key, value in overrides.items():
-        if "." in key:
-            comp, name = key.split(".", 1)
-            nested.setdefault(comp, {})[name] = value
-        else:
-            cfg = dataclasses.replace(cfg, **{key: value})
-    for comp, kv in nested.items():
-        cfg = dataclasses.replace(cfg, **{comp: dataclasses.replace(getattr(cfg, comp), **kv)})
-    return cfg
+from _tuning import config_with, map_trials, parse_seeds
 
 
 def trial_spec(seed: int, args: argparse.Namespace):  # noqa: ANN201
@@ -64,7 +46,7 @@ def trial_spec(seed: int, args: argparse.Namespace):  # noqa: ANN201
         flow=args.flow,
         ycb_dir=args.ycb_dir,
         world=WorldConfig(camera=CameraConfig(width=args.width, height=args.height)),
-        method=_config(json.loads(args.set)),
+        method=config_with(json.loads(args.set)),
     )
 
 
@@ -128,7 +110,7 @@ def main() -> None:
         text = getattr(args, name)
         if text is not None:
             try:
-                _config(json.loads(text))
+                config_with(json.loads(text))
             except (ValueError, TypeError, AttributeError) as e:
                 raise SystemExit(f"--{name} {text!r} is not a config override: {e}") from None
     rows = map_trials(_one, [(s, args) for s in seeds], args.workers)
