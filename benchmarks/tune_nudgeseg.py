@@ -6,6 +6,7 @@ are NudgeSegConfig fields or "component.field" (e.g. "policy.distance_m").
 
     python benchmarks/tune_nudgeseg.py --objects rocks --seeds 0-4 \
         --set '{"policy.distance_m": 0.005}' [--flow dis|oracle] [--robot arm|quadrotor]
+        [--eps-angle 30] [--eps-magnitude 20]
         [--workers 2] [--pictures DIR] [--against '{}']
 
 With ``--against OVERRIDES`` the same seeds also run with those overrides (``'{}'``: the
@@ -47,6 +48,8 @@ def trial_spec(seed: int, args: argparse.Namespace):  # noqa: ANN201
         ycb_dir=args.ycb_dir,
         world=WorldConfig(camera=CameraConfig(width=args.width, height=args.height)),
         method=config_with(json.loads(args.set)),
+        eps_magnitude_pct=args.eps_magnitude,
+        eps_angle_deg=args.eps_angle,
     )
 
 
@@ -56,6 +59,12 @@ def add_trial_arguments(ap: argparse.ArgumentParser, *, objects: str, budget: st
     ap.add_argument("--seeds", default="0-4", help="e.g. 0-4 or 0,3,7 (tuning seeds: < 100)")
     ap.add_argument("--set", default=budget, help="JSON config overrides")
     ap.add_argument("--flow", default="dis")
+    ap.add_argument(
+        "--eps-magnitude", type=float, default=0.0, help="flow noise eps_M, %% (Table III)"
+    )
+    ap.add_argument(
+        "--eps-angle", type=float, default=0.0, help="flow noise eps_A, degrees (Table III)"
+    )
     ap.add_argument("--robot", default="arm")
     ap.add_argument("--width", type=int, default=800)
     ap.add_argument("--height", type=int, default=600)
