@@ -221,8 +221,8 @@ class NudgeSegConfig:
 
     @property
     def nudged_area_px(self) -> int:
-        """The smallest segment the policy nudges (``min_nudged_area_px`` or, if None,
-        ``min_object_area_px``)."""
+        """The smallest segment the policy nudges, and an object's worth of lost flow
+        (``min_nudged_area_px`` or, if None, ``min_object_area_px``)."""
         if self.min_nudged_area_px is None:
             return self.min_object_area_px
         return self.min_nudged_area_px
@@ -1038,7 +1038,8 @@ class _Run:
 
     def _object_sized(self, events: Sequence[SegmentEvent]) -> list[SegmentEvent]:
         """``events`` without the segments below ``min_nudged_area_px`` (all if None):
-        a part smaller than the smallest nudged segment does not reopen the search."""
+        a part smaller than the smallest nudged segment is not verified and does not
+        reopen the search."""
         small = self.cfg.min_nudged_area_px
         return list(events) if small is None else [e for e in events if e.area >= small]
 
@@ -1228,12 +1229,8 @@ class _Run:
         With ``termination.verify_attempts`` > 1 (and the belief), a segment the push
         left unconfirmed is pushed again."""
         offset = self.cfg.policy.boundary_offset_px
-        pending = [e.label for e in self.history.at(self.steps[-1].index)]
-        if self.cfg.min_nudged_area_px is not None:
-            # Segments below the smallest nudged one are not pushed for their own sake.
-            areas = np.bincount(self.labels.ravel())
-            small = self.cfg.min_nudged_area_px
-            pending = [q for q in pending if q < areas.size and areas[q] >= small]
+        # Segments below the smallest nudged one are not pushed for their own sake.
+        pending = [e.label for e in self._object_sized(self.history.at(self.steps[-1].index))]
         tc = self.cfg.termination
         belief = self.belief if tc.use_belief else None
         if belief is not None and tc.skip_confirmed:
