@@ -1,4 +1,5 @@
-"""What the benchmark scripts that run tuning trials share: the seed list and the pool.
+"""What the benchmark scripts that run tuning trials share: the seed list, config overrides
+and the pool.
 
 Imported by the scripts beside it (``python benchmarks/x.py`` puts this folder on the
 path); not part of the package.
