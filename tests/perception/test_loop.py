@@ -725,6 +725,34 @@ def test_a_verification_push_that_moved_nothing_is_made_again() -> None:
         TerminationConfig(verify_attempts=0)
 
 
+def test_a_verification_push_comes_from_a_side_no_earlier_push_met_its_segment_from() -> None:
+    """Two touching blobs segmented as one (the scripted segmenter returns their union).
+    The policy pushes it from the left and it moves as one. As printed, verification
+    pushes from the hull vertex farthest from the centre, here again on the left: the
+    same test. With verify_new_side_px it comes from the right, and still touches it."""
+
+    def run(side: float | None) -> NudgeSegResult:
+        robot = FakeRobot(n_blobs=2, seed=0)
+        termination = dataclasses.replace(SCRIPTED.termination, verify_new_side_px=side)
+        config = dataclasses.replace(SCRIPTED, termination=termination, max_nudges=4)
+        return run_nudgeseg(
+            robot,
+            _ZeroFlow(),
+            config=config.without(*WITHOUT_BELIEF),
+            segmenter=_Scripted(lambda n: lab(robot.labels() > 0)),
+        )
+
+    for side, same_side in ((None, True), (30.0, False)):
+        steps = run(side).steps
+        assert [s.kind for s in steps] == ["active", "interactive", "verification"]
+        pushed, verified = steps[1], steps[2]
+        assert pushed.contact and verified.contact and pushed.label == verified.label == 1
+        alignment = float(pushed.direction_px @ verified.direction_px)
+        assert alignment > 0.5 if same_side else alignment < -0.9
+    with pytest.raises(ValueError, match="verify_new_side_px"):
+        TerminationConfig(verify_new_side_px=-1.0)
+
+
 def test_a_raised_part_of_the_pile_that_never_moves_is_pushed_from_three_sides() -> None:
     """The camera move shows something raised inside the pile (parallax); no push makes
     it move (the segmenter sees nothing). The exploring policy pushes it three times,

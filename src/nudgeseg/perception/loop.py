@@ -77,7 +77,12 @@ from nudgeseg.perception.masks import (
     warp_labels,
     warp_mask,
 )
-from nudgeseg.perception.morphology import Box, bounding_box, near_segments, uncrop
+from nudgeseg.perception.morphology import (
+    Box,
+    bounding_box,
+    near_segments,
+    uncrop,
+)
 from nudgeseg.perception.pile import (
     PileConfig,
     PileEstimate,
@@ -1036,6 +1041,24 @@ class _Run:
             config=self.cfg.termination,
         )
 
+    def _pushed_from(self, mask: NDArray[np.bool_], reach_px: float) -> list[NDArray[np.float64]]:
+        """Directions of the earlier pushes with contact (after the first nudge, which
+        pushes the whole pile) whose path's first ``reach_px`` pixels cross ``mask``:
+        pushes that met this segment (where it was then; it has moved a few pixels a
+        nudge since, which the reach covers)."""
+        h, w = mask.shape
+        t = np.arange(0.0, reach_px + 1.0, 2.0)
+        out = []
+        for r in self.steps:
+            if not r.contact or r.kind == "active":
+                continue
+            path = r.point_px[None, :] + t[:, None] * r.direction_px[None, :]
+            u = np.clip(np.rint(path[:, 0]).astype(int), 0, w - 1)
+            v = np.clip(np.rint(path[:, 1]).astype(int), 0, h - 1)
+            if mask[v, u].any():
+                out.append(np.asarray(r.direction_px, dtype=np.float64))
+        return out
+
     def _object_sized(self, events: Sequence[SegmentEvent]) -> list[SegmentEvent]:
         """``events`` without the segments below ``min_nudged_area_px`` (all if None):
         a part smaller than the smallest nudged segment is not verified and does not
@@ -1252,11 +1275,14 @@ class _Run:
             # A repeated push is longer after contact without motion (the belief's factor).
             factor = belief.retry_factor if belief is not None and pushes.get(target) else 1.0
             t0 = time.perf_counter()
+            tried = list(missed.get(target, []))
+            if tc.verify_new_side_px is not None:
+                tried += self._pushed_from(mask, offset + tc.verify_new_side_px)
             point, direction = verification_nudge(
                 mask,
                 offset_px=offset,
                 avoid=(self.labels > 0) & ~mask,
-                not_from=np.array(missed[target]) if missed.get(target) else None,
+                not_from=np.array(tried) if tried else None,
             )
             nudge = _Nudge(
                 "verification",

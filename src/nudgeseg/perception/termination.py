@@ -107,6 +107,16 @@ class TerminationConfig:
     # paper's test of it. Tuning seeds (IoU, off -> on): grassmoss 0-29 0.747 -> 0.767,
     # 30-59 0.749 -> 0.776 (+0.8 nudges); rocks, ycb and ycb-attached within +-0.005.
     verify_merged: bool = True
+    # Addition (None = off, as printed: the paper pushes towards the centre from where
+    # it does not say): a verification push comes from the side least aligned with the
+    # earlier pushes that met its segment (those whose path crosses it within this many
+    # pixels of the tool's start, plus the policy's boundary offset). A stack, or a box
+    # with another leaning on it, moves as one body whenever its base is pushed, so a
+    # second push from the side that revealed the segment repeats that test instead of
+    # making a new one. Tried at 30 px on tuning seeds 0-59: IoU +0.012 (YCB), -0.008
+    # (YCB-attached), -0.003 (GrassMoss), +0.016 (Rocks), +0.009 (ycb-more), all
+    # inside +-0.022 (docs/issue10.md).
+    verify_new_side_px: float | None = None
 
     def __post_init__(self) -> None:
         if self.n_compare < 1:
@@ -125,6 +135,10 @@ class TerminationConfig:
         ):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.verify_new_side_px is not None and not self.verify_new_side_px >= 0:
+            raise ValueError(
+                f"verify_new_side_px must be >= 0 or None, got {self.verify_new_side_px}"
+            )
 
 
 class ConvergenceWindow:
