@@ -390,6 +390,25 @@ def test_two_halves_of_one_rigid_motion_merge() -> None:
     assert not ev.distinct
 
 
+def test_two_parts_of_a_body_whose_flow_is_not_affine_merge_with_the_seam_band() -> None:
+    """One body, cut at x = 60, whose flow grows with the square of x (not affine): each
+    part's affine model of its whole interior misses at the cut, by more than the
+    one-body bound, so by default the parts stay apart (no evidence either way). Models
+    fitted within seam_band_px of the cut agree there, and the parts merge."""
+    left, right = _box(20, 60, 20, 60), _box(20, 60, 60, 110)
+    xx = np.mgrid[0:H, 0:W][1].astype(np.float32)
+    flow = np.zeros((H, W, 2), np.float32)
+    flow[..., 0] = 2.0 + 0.01 * (xx - 20) ** 2
+    whole, ev = merge_by_motion(_created(_labels(left, right)), flow, config=CFG)
+    assert whole.labels.max() == 2 and not ev.is_distinct(1, 2)
+    band = dataclasses.replace(CFG, seam_band_px=12)
+    seam, _ = merge_by_motion(_created(_labels(left, right)), flow, config=band)
+    assert seam.labels.max() == 1
+    np.testing.assert_array_equal(seam.labels == 1, left | right)
+    with pytest.raises(ValueError, match="seam_band_px"):
+        MaskConfig(seam_band_px=0)
+
+
 def test_neighbours_that_moved_differently_stay_apart_for_good() -> None:
     a, b = _box(20, 60, 20, 60), _box(20, 60, 60, 100)
     flow = np.zeros((H, W, 2), np.float32)

@@ -73,6 +73,7 @@ Two of these readings go beyond the algorithm as printed, and each has a switch 
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Literal
@@ -154,6 +155,15 @@ class MaskConfig:
     # one-body nudges: 0.5 lets one nudge that showed one body outvote it.
     assumed_apart_weight: float = 0.5
     adjacency_px: int = 3  # segments closer than this are neighbours, px
+    # Addition (None = off): the gap across a shared edge is measured with affine models
+    # fitted to each segment's interior within this many pixels of the edge, not to the
+    # whole interior. A rolling can or a turning box does not move as one affine flow in
+    # the image, so a model of the whole part misses at the cut by more than the
+    # one-body bound even when the two parts are one rigid body; near the cut the flow
+    # is close to affine. Falls back to the whole interior with too few samples there.
+    # Tried at 12 px on tuning seeds 0-59: IoU +0.019 (YCB), -0.009 (YCB-attached),
+    # +0.008 (GrassMoss), -0.011 (Rocks), all inside +-0.03 (docs/issue10.md).
+    seam_band_px: int | None = None
     # Shape regularisation of every refined segment, :func:`regularize` (not in the paper).
     regularize: bool = True  # False: regularize() returns its input (as in the paper)
     fill_holes: bool = True  # fill the holes of a segment that no other segment occupies
@@ -175,6 +185,8 @@ class MaskConfig:
             raise ValueError("same_motion_px and same_motion_rel must be >= 0")
         if not self.assumed_apart_weight >= 0.0:
             raise ValueError(f"assumed_apart_weight must be >= 0, got {self.assumed_apart_weight}")
+        if self.seam_band_px is not None and self.seam_band_px < 1:
+            raise ValueError(f"seam_band_px must be >= 1 or None, got {self.seam_band_px}")
         if not self.distinct_strong_factor > 1.0:
             raise ValueError(
                 f"distinct_strong_factor must be > 1, got {self.distinct_strong_factor}"
@@ -1114,6 +1126,38 @@ def _segment_motions(
     return out
 
 
+def _seam_motion(
+    labels: NDArray[np.uint16],
+    flow: NDArray[np.floating],
+    valid: NDArray[np.bool_] | None,
+    cfg: MaskConfig,
+    k: int,
+    touch: NDArray[np.float64],
+) -> _SegmentMotion | None:
+    """The affine motion of segment ``k``'s interior (eroded by ``motion_erode_px``)
+    within ``seam_band_px`` of the contact pixels ``touch`` ((N, 2) (u, v)), or None
+    with fewer than ``min_motion_samples`` samples there."""
+    assert cfg.seam_band_px is not None
+    h, w = labels.shape
+    pad = cfg.seam_band_px + cfg.motion_erode_px + 2
+    u0, v0 = np.floor(touch.min(axis=0)).astype(int) - pad
+    u1, v1 = np.ceil(touch.max(axis=0)).astype(int) + pad + 1
+    box = (slice(max(v0, 0), min(v1, h)), slice(max(u0, 0), min(u1, w)))
+    r0, c0 = box[0].start, box[1].start
+    seeds = np.ones((box[0].stop - r0, box[1].stop - c0), np.uint8)
+    seeds[touch[:, 1].astype(int) - r0, touch[:, 0].astype(int) - c0] = 0
+    near = cv2.distanceTransform(seeds, cv2.DIST_L2, 3) <= cfg.seam_band_px
+    seg = (labels[box] == k).astype(np.uint8)
+    if cfg.motion_erode_px > 0:
+        seg = np.asarray(
+            cv2.erode(seg, disk(cfg.motion_erode_px), borderType=cv2.BORDER_CONSTANT, borderValue=0)
+        )
+    sel = (seg > 0) & near
+    if valid is not None:
+        sel &= valid[box]
+    return _sampled_motion(sel, box, flow, cfg.min_motion_samples)
+
+
 def _contacts(
     labels: NDArray[np.uint16], reach_px: int
 ) -> dict[tuple[int, int], NDArray[np.float64]]:
@@ -1215,7 +1259,10 @@ def merge_by_motion(
         return refinement, ev
     motions = _segment_motions(labels, flow, flow_valid, config)
     _record_nudge(ev, refinement.events, motions, config)
-    candidates = _merge_candidates(labels, motions, ev, refinement.events, config)
+    seam = None
+    if config.seam_band_px is not None:
+        seam = functools.partial(_seam_motion, labels, flow, flow_valid, config)
+    candidates = _merge_candidates(labels, motions, ev, refinement.events, config, seam)
     w = config.assumed_apart_weight
     blocks = (
         (lambda a, b: ev.blocks_merge(a, b, assumed_weight=w))
@@ -1253,9 +1300,11 @@ def _merge_candidates(
     ev: MotionEvidence,
     events: tuple[SegmentEvent, ...],
     cfg: MaskConfig,
+    seam: Callable[[int, NDArray[np.float64]], _SegmentMotion | None] | None = None,
 ) -> list[tuple[float, int, int]]:
     """``(gap, a, b)`` of the neighbouring pairs that moved as one body in this nudge;
-    pairs that moved apart are added to ``ev.distinct``."""
+    pairs that moved apart are added to ``ev.distinct``. ``seam(k, touch)``, if given,
+    is segment ``k``'s motion near the contact pixels ``touch`` (``seam_band_px``)."""
     candidates: list[tuple[float, int, int]] = []
     actions = {e.label: e.action for e in events}
 
@@ -1270,7 +1319,12 @@ def _merge_candidates(
         # has none (both models agree where the parts meet); two bodies that moved
         # differently do. Each model is extrapolated only from its interior to its own
         # edge, so this is robust to the smeared flow at the edge itself.
-        gap = float(np.median(ma.motion.gap_at(mb.motion, touch)))
+        fa, fb = ma.motion, mb.motion
+        if seam is not None:
+            sa, sb = seam(a, touch), seam(b, touch)
+            fa = sa.motion if sa is not None else fa
+            fb = sb.motion if sb is not None else fb
+        gap = float(np.median(fa.gap_at(fb, touch)))
         tol = cfg.distinct_gap_px + cfg.distinct_gap_rel * max(ma.speed, mb.speed)
         strong = cfg.distinct_strong_factor * tol if cfg.weigh_evidence else tol
         if gap > strong:
