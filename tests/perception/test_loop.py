@@ -753,6 +753,36 @@ def test_a_verification_push_comes_from_a_side_no_earlier_push_met_its_segment_f
         TerminationConfig(verify_new_side_px=-1.0)
 
 
+def test_the_final_labels_join_a_convex_whole_with_join_solidity() -> None:
+    """The scripted segmenter cuts one can into its lid and its label every nudge; no
+    nudge shows them moving apart. The final hypothesis keeps the two segments by
+    default and joins them with masks.join_solidity; the run's own hypotheses (and so
+    its nudges) are the same either way."""
+    yy, xx = np.mgrid[0:240, 0:320]
+    lid = ((yy - 110) / 30.0) ** 2 + ((xx - 130) / 15.0) ** 2 <= 1
+    label = np.zeros((240, 320), bool)
+    label[80:141, 130:220] = True
+    label &= ~lid
+    runs = [
+        run_nudgeseg(
+            FakeRobot(n_blobs=2, seed=0),
+            _ZeroFlow(),
+            config=dataclasses.replace(
+                SCRIPTED,
+                masks=dataclasses.replace(SCRIPTED.masks, join_solidity=join),
+                max_nudges=4,
+            ),
+            segmenter=_Scripted(lambda n: lab(lid, label)),
+        )
+        for join in (None, 0.85)
+    ]
+    assert mean_iou(runs[0].labels, lab(lid, label)) == 1.0
+    assert mean_iou(runs[1].labels, lab(lid | label)) == 1.0
+    assert [s.point_px.tolist() for s in runs[0].steps] == [
+        s.point_px.tolist() for s in runs[1].steps
+    ]
+
+
 def test_a_raised_part_of_the_pile_that_never_moves_is_pushed_from_three_sides() -> None:
     """The camera move shows something raised inside the pile (parallax); no push makes
     it move (the segmenter sees nothing). The exploring policy pushes it three times,

@@ -16,10 +16,12 @@ from nudgeseg.perception.masks import (
     SegmentHistory,
     forward_map,
     iou_matrix,
+    join_convex,
     mean_iou,
     merge_by_motion,
     overlap_matrix,
     relabel_sequential,
+    solidity,
     warp_flow,
     warp_labels,
     warp_mask,
@@ -407,6 +409,36 @@ def test_two_parts_of_a_body_whose_flow_is_not_affine_merge_with_the_seam_band()
     np.testing.assert_array_equal(seam.labels == 1, left | right)
     with pytest.raises(ValueError, match="seam_band_px"):
         MaskConfig(seam_band_px=0)
+
+
+def test_join_convex_joins_the_parts_of_a_convex_whole_unless_the_nudges_kept_them_apart() -> None:
+    """A can lying on its side, cut into its lid (an ellipse) and its label (a rectangle
+    the lid bites into): the union is convex, more than either part, so the two segments
+    are joined. Two boxes of different heights side by side make an L: kept apart.
+    Strong evidence of two bodies, or weak evidence of a whole nudge, keeps even the
+    can's parts apart; off (None) nothing changes."""
+    yy, xx = np.mgrid[0:H, 0:W]
+    lid = ((yy - 40) / 20.0) ** 2 + ((xx - 30) / 10.0) ** 2 <= 1
+    label = _box(20, 61, 30, 100) & ~lid
+    cut = _labels(lid, label)
+    cfg = dataclasses.replace(CFG, join_solidity=0.85)
+    joined = join_convex(cut, MotionEvidence(), config=cfg)
+    assert joined.max() == 1
+    np.testing.assert_array_equal(joined == 1, lid | label)
+    low, high = _box(40, 60, 20, 50), _box(10, 60, 50, 80)
+    ell = _labels(low, high)
+    assert solidity(low | high) < 0.85 < min(solidity(low), solidity(high))
+    np.testing.assert_array_equal(join_convex(ell, MotionEvidence(), config=cfg), ell)
+    for ev in (
+        MotionEvidence(distinct={(1, 2)}),
+        MotionEvidence(history={1: (1,), 2: (0,)}, n_nudges=1),
+        MotionEvidence(apart={(1, 2): 1.0}),
+    ):
+        np.testing.assert_array_equal(join_convex(cut, ev, config=cfg), cut)
+    assert join_convex(cut, MotionEvidence(apart={(1, 2): 0.5}), config=cfg).max() == 1
+    np.testing.assert_array_equal(join_convex(cut, MotionEvidence(), config=CFG), cut)
+    with pytest.raises(ValueError, match="join_solidity"):
+        MaskConfig(join_solidity=1.5)
 
 
 def test_neighbours_that_moved_differently_stay_apart_for_good() -> None:

@@ -68,6 +68,7 @@ from nudgeseg.perception.masks import (
     SegmentEvent,
     SegmentHistory,
     forward_map,
+    join_convex,
     labels_present,
     merge_by_motion,
     refine_hypothesis,
@@ -710,18 +711,21 @@ class _Run:
         return snap_to_edges(self.before.image, self._completed(), config=self.cfg.edge_snap)
 
     def _completed(self) -> NDArray[np.uint16]:
-        """The final hypothesis, grown over the untextured parts next to its segments
-        (complete.py); the loop's own without a pile (no table to measure texture on)."""
+        """The final hypothesis: touching segments with a convex union joined
+        (``masks.join_solidity``, masks.join_convex), then grown over the untextured
+        parts next to its segments (complete.py); no growing without a pile (no table
+        to measure texture on)."""
+        labels = join_convex(self.labels, self.evidence, config=self.cfg.masks)
         c = self.cfg.completion
-        if not c.enabled or self.pile.shape != self.labels.shape or not self.labels.any():
-            return self.labels
+        if not c.enabled or self.pile.shape != labels.shape or not labels.any():
+            return labels
         assert self.before is not None
         near = near_segments(
             self.pile.astype(np.uint16),
-            self.labels,
+            labels,
             margin_px=self.cfg.completion_table_margin_px,
         )
-        return complete_untextured(self.before.image, self.labels, ~near, config=c)
+        return complete_untextured(self.before.image, labels, ~near, config=c)
 
     # ------------------------------------------------------------------ the step
 

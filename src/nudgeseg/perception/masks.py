@@ -114,6 +114,8 @@ __all__ = [
     "labels_present",
     "relabel_sequential",
     "MotionEvidence",
+    "join_convex",
+    "solidity",
     "merge_by_motion",
     "regularize",
 ]
@@ -175,6 +177,17 @@ class MaskConfig:
     # A cluster matching several segments (or covering a solid part of another) is
     # divided among them; False: it updates the one it overlaps most, as printed.
     divide_clusters: bool = True
+    # Addition (None = off): in the final hypothesis, two touching segments whose union
+    # is at least this convex (solidity: area over the convex hull's area plus half its
+    # perimeter, the hull of pixel centres being half a pixel short all round), and at
+    # least as convex as either part, are joined unless the nudges kept them apart
+    # (strong evidence, or weak evidence of join_max_apart nudges or more; see
+    # join_convex). A can cut into its lid and its label, or a box into two faces, is
+    # a convex whole; two objects side by side rarely are. 0.85 on tuning seeds 30-89
+    # (the same trajectories, so exact pairs): IoU +0.005 YCB, +0.005 YCB-attached,
+    # +0.001 GrassMoss, +0.002 Rocks, +0.006 ycb-more (docs/issue10.md).
+    join_solidity: float | None = None
+    join_max_apart: float = 1.0
 
     def __post_init__(self) -> None:
         if not 0.0 < self.tau_h < 1.0:
@@ -185,6 +198,8 @@ class MaskConfig:
             raise ValueError("same_motion_px and same_motion_rel must be >= 0")
         if not self.assumed_apart_weight >= 0.0:
             raise ValueError(f"assumed_apart_weight must be >= 0, got {self.assumed_apart_weight}")
+        if self.join_solidity is not None and not 0.0 < self.join_solidity <= 1.0:
+            raise ValueError(f"join_solidity must be in (0, 1] or None, got {self.join_solidity}")
         if self.seam_band_px is not None and self.seam_band_px < 1:
             raise ValueError(f"seam_band_px must be >= 1 or None, got {self.seam_band_px}")
         if not self.distinct_strong_factor > 1.0:
@@ -1422,6 +1437,77 @@ def _merged(
 
 
 # --------------------------------------------------------------- shape regularisation
+
+
+def solidity(mask: NDArray[np.bool_]) -> float:
+    """Area of ``mask`` over the area of its convex hull plus half the hull's perimeter
+    (the hull through pixel centres misses half a pixel all round), 0 for an empty mask."""
+    vs, us = np.nonzero(mask)
+    if vs.size == 0:
+        return 0.0
+    hull = cv2.convexHull(np.column_stack([us, vs]).astype(np.int32))
+    return float(vs.size / max(cv2.contourArea(hull) + 0.5 * cv2.arcLength(hull, True), 1.0))
+
+
+def join_convex(
+    labels: NDArray[np.uint16],
+    evidence: MotionEvidence,
+    *,
+    config: MaskConfig = MaskConfig(),
+) -> NDArray[np.uint16]:
+    """Join touching segments whose union is convex, unless the nudges kept them apart
+    (an addition, for the final hypothesis; ``config.join_solidity`` None: ``labels``).
+
+    Merging by motion (:func:`merge_by_motion`) joins two parts of one body only in a
+    nudge whose gap across their cut is within ``same_gap_px``. A rolling can or a
+    turning box seldom gives one: its lid and label, or two faces, stay two segments
+    with no evidence either way, or weak evidence only. Their union is convex, where
+    two objects side by side make a notch. So, best pair first, two touching segments
+    (within ``adjacency_px``) are joined when the union's :func:`solidity` is at least
+    ``join_solidity`` and at least either part's, the pair has no strong evidence of two
+    bodies (``evidence.distinct`` or one observed to move while the other stayed) and
+    less than ``join_max_apart`` of weak evidence; until no pair qualifies. Labels are
+    those of ``evidence`` (the loop's hypothesis); the result is renumbered 1..K.
+    """
+    labels = check_labels("labels", labels)
+    th = config.join_solidity
+    if th is None:
+        return labels
+    out = labels.copy()
+    alive = {int(k) for k in labels_present(out) if k > 0}
+    groups = {k: {k} for k in alive}
+
+    def blocked(a: int, b: int) -> bool:
+        for p in groups[a]:
+            for q in groups[b]:
+                key = (min(p, q), max(p, q))
+                if (
+                    key in evidence.distinct
+                    or evidence.apart.get(key, 0.0) >= config.join_max_apart
+                ):
+                    return True
+                hp, hq = evidence.history.get(p, ()), evidence.history.get(q, ())
+                if any({x, y} == {0, 1} for x, y in zip(hp, hq, strict=False)):
+                    return True
+        return False
+
+    while True:
+        best: tuple[float, int, int] | None = None
+        for a, b in sorted(touching_pairs(out, reach_px=config.adjacency_px)):
+            if blocked(a, b):
+                continue
+            box = bounding_box((out == a) | (out == b))
+            assert box is not None
+            win = out[box]
+            sa, sb = solidity(win == a), solidity(win == b)
+            su = solidity((win == a) | (win == b))
+            if su >= th and su >= max(sa, sb) and (best is None or su > best[0]):
+                best = (su, a, b)
+        if best is None:
+            return relabel_sequential(out)
+        _, a, b = best
+        out[out == b] = a
+        groups[a] |= groups.pop(b)
 
 
 def regularize(
