@@ -436,7 +436,8 @@ def test_join_convex_joins_the_parts_of_a_convex_whole_unless_the_nudges_kept_th
     ):
         np.testing.assert_array_equal(join_convex(cut, ev, config=cfg), cut)
     assert join_convex(cut, MotionEvidence(apart={(1, 2): 0.5}), config=cfg).max() == 1
-    np.testing.assert_array_equal(join_convex(cut, MotionEvidence(), config=CFG), cut)
+    off = dataclasses.replace(CFG, join_solidity=None)
+    np.testing.assert_array_equal(join_convex(cut, MotionEvidence(), config=off), cut)
     with pytest.raises(ValueError, match="join_solidity"):
         MaskConfig(join_solidity=1.5)
 

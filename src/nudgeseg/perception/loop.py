@@ -443,6 +443,13 @@ ADDITIONS: dict[str, Addition] = _additions(
         "only strong evidence of two bodies vetoes a merge; one-body nudges outvote weak",
     ),
     Addition(
+        "join-convex",
+        "Algorithm 1",
+        "masks.join_solidity",
+        None,
+        "touching final segments whose union is convex, never seen apart, are joined",
+    ),
+    Addition(
         "complete-untextured",
         "Algorithm 1",
         "completion.enabled",

@@ -186,7 +186,7 @@ class MaskConfig:
     # a convex whole; two objects side by side rarely are. 0.85 on tuning seeds 30-89
     # (the same trajectories, so exact pairs): IoU +0.005 YCB, +0.005 YCB-attached,
     # +0.001 GrassMoss, +0.002 Rocks, +0.006 ycb-more (docs/issue10.md).
-    join_solidity: float | None = None
+    join_solidity: float | None = 0.85
     join_max_apart: float = 1.0
 
     def __post_init__(self) -> None:
