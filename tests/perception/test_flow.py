@@ -219,6 +219,8 @@ def test_dis_config_rejects_bad_values() -> None:
         DISConfig(rho_blur_sigma=-1.0)
     with pytest.raises(ValueError, match="crop_finest_scale must be >= 0 or None, got -1"):
         DISConfig(crop_finest_scale=-1)
+    with pytest.raises(ValueError, match="crop_gradient_iterations must be >= 1 or None, got 0"):
+        DISConfig(crop_gradient_iterations=0)
 
 
 def test_dis_rejects_bad_images() -> None:
@@ -288,6 +290,17 @@ def test_the_flow_of_a_crop_is_computed_on_the_crop_only() -> None:
     )
     inner = disc[box] & (cv2.erode(disc[box].astype(np.uint8), np.ones((15, 15))) > 0)
     np.testing.assert_allclose(np.median(crop.flow[inner], axis=0), (5, 2), atol=0.3)
+    # More gradient-descent iterations change the crop's flow only, and still find the
+    # motion; the whole frame keeps the preset's.
+    longer = DISFlow(DISConfig(crop_gradient_iterations=40))
+    crop40 = estimate_crop(longer, frame(a, 0), frame(b, 1), box)
+    assert np.abs(crop40.flow - crop.flow).max() > 1e-3
+    np.testing.assert_allclose(np.median(crop40.flow[inner], axis=0), (5, 2), atol=0.3)
+    np.testing.assert_allclose(
+        longer.estimate(frame(a, 0), frame(b, 1)).flow,
+        dis.estimate(frame(a, 0), frame(b, 1)).flow,
+        atol=1e-4,
+    )
 
     class FullOnly:
         name = "full-only"

@@ -224,6 +224,13 @@ class DISConfig:
     # about 3x the time per call. Level 0 in the active step too lifted Rocks to 0.808
     # but cost GrassMoss 0.029 (docs/issue10.md).
     crop_finest_scale: int | None = 0
+    # Gradient-descent iterations of each patch in :meth:`DISFlow.estimate_crop` (None =
+    # the preset's, 12 for ultrafast); the active step's full-frame calls keep the
+    # preset's. 25 lowers the end-point error on the nudges' crops (YCB tuning seeds 0-9
+    # 3.92 -> 3.70 px, benchmarks/flow_on_nudges.py) but not the method's error
+    # everywhere: tuning seeds 0-99, IoU Rocks +0.029, YCB -0.005, YCB-attached -0.012
+    # (DR75 -5.8 points), so it stays off (docs/issue10.md).
+    crop_gradient_iterations: int | None = None
     variational_iterations: int | None = None  # variational refinement iterations (None = preset's)
     # Pixels between patch centres (None = the preset's, 4). 3 brings DIS on the loop's
     # crop back to the whole frame's end-point error on moving pixels (2.55 against
@@ -245,6 +252,9 @@ class DISConfig:
             value = getattr(self, name)
             if value is not None and value < 0:
                 raise ValueError(f"{name} must be >= 0 or None, got {value}")
+        gd = self.crop_gradient_iterations
+        if gd is not None and gd < 1:
+            raise ValueError(f"crop_gradient_iterations must be >= 1 or None, got {gd}")
         if self.patch_stride is not None and self.patch_stride < 1:
             raise ValueError(f"patch_stride must be >= 1 or None, got {self.patch_stride}")
         if self.variational_iterations is not None and self.variational_iterations < 0:
@@ -318,13 +328,19 @@ class DISFlow(ImageFlowEstimator):
         self.config = config
         self._dis = self._make(config.finest_scale)
         crop = config.finest_scale if config.crop_finest_scale is None else config.crop_finest_scale
-        self._crop_dis = self._dis if crop == config.finest_scale else self._make(crop)
+        gd = config.crop_gradient_iterations
+        same = crop == config.finest_scale and gd is None
+        self._crop_dis = self._dis if same else self._make(crop, gd)
 
-    def _make(self, finest_scale: int | None) -> cv2.DISOpticalFlow:
+    def _make(
+        self, finest_scale: int | None, gradient_iterations: int | None = None
+    ) -> cv2.DISOpticalFlow:
         config = self.config
         dis = cv2.DISOpticalFlow.create(_PRESETS[config.preset])
         if finest_scale is not None:
             dis.setFinestScale(int(finest_scale))
+        if gradient_iterations is not None:
+            dis.setGradientDescentIterations(int(gradient_iterations))
         if config.variational_iterations is not None:
             dis.setVariationalRefinementIterations(int(config.variational_iterations))
         if config.patch_stride is not None:
