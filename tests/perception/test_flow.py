@@ -24,6 +24,7 @@ from nudgeseg.perception.flow import (
     FlowResult,
     OracleFlow,
     estimate_crop,
+    flow_magnitude,
     forward_backward_error,
     make_flow_estimator,
     rho_scale,
@@ -314,3 +315,26 @@ def test_the_flow_of_a_crop_is_computed_on_the_crop_only() -> None:
     np.testing.assert_allclose(cropped.uncertainty, full.uncertainty[box], atol=1e-4)
     whole = estimate_crop(FullOnly(), frame(a, 0), frame(b, 1), None)
     assert whole.flow.shape == (H, W, 2)
+
+
+def test_the_forward_backward_error_does_not_depend_on_where_the_flows_lie() -> None:
+    """The same flows at other addresses give the same rho to the last bit (a trial run
+    after other trials in one process must not part ways with the same trial run first).
+    cv2.magnitude on the strided components changed with the buffers' 16-byte offsets."""
+    rng = np.random.default_rng(1)
+    h, w = 443, 666
+    fw = rng.normal(0.0, 3.0, (h, w, 2)).astype(np.float32)
+    bw = rng.normal(0.0, 3.0, (h, w, 2)).astype(np.float32)
+
+    def at_offset(a: np.ndarray, offset: int) -> np.ndarray:
+        buf = np.empty(a.nbytes + 128, np.uint8)
+        start = (-buf.ctypes.data) % 64 + offset
+        out = np.ndarray(a.shape, a.dtype, buffer=buf, offset=start)
+        out[...] = a
+        return out
+
+    ref = forward_backward_error(fw, bw)
+    for offset in range(0, 64, 4):
+        got = forward_backward_error(at_offset(fw, offset), at_offset(bw, offset))
+        np.testing.assert_array_equal(got, ref)
+    np.testing.assert_allclose(flow_magnitude(fw), np.hypot(fw[..., 0], fw[..., 1]), rtol=1e-6)

@@ -41,7 +41,7 @@ from nudgeseg.perception.checks import (
     check_labels,
     check_mask,
 )
-from nudgeseg.perception.flow import warp_by_flow
+from nudgeseg.perception.flow import flow_magnitude, warp_by_flow
 from nudgeseg.perception.morphology import (
     disk,
     fill_holes,
@@ -422,7 +422,7 @@ def _inside(points: NDArray[np.float32], h: int, w: int) -> NDArray[np.bool_]:
 
 
 def _magnitude_at_least(flow: NDArray[np.float32], threshold: float) -> NDArray[np.bool_]:
-    return cv2.magnitude(flow[..., 0], flow[..., 1]) >= threshold
+    return flow_magnitude(flow) >= threshold
 
 
 def _background_error(

@@ -175,7 +175,21 @@ def _forward_backward_error(
     forward: NDArray[np.float32], backward: NDArray[np.float32]
 ) -> NDArray[np.float32]:
     loop = forward + warp_by_flow(backward, forward)
-    return cv2.magnitude(loop[..., 0], loop[..., 1])
+    return flow_magnitude(loop)
+
+
+def flow_magnitude(flow: NDArray[np.float32]) -> NDArray[np.float32]:
+    """Per-pixel length ``sqrt(dx^2 + dy^2)`` of an ``(H, W, 2)`` float32 flow, (H, W).
+
+    numpy, not ``cv2.magnitude``: OpenCV's result changed in the last bit with the
+    buffers' addresses (measured: 1 to 3 pixels in 300 000 at some 4-byte offsets out of
+    64, for the same values), so a trial run in a process after other trials could part
+    ways with the same trial run first. numpy's float32 products, sums and square roots
+    are rounded alike at every address.
+    """
+    f = np.asarray(flow, dtype=np.float32)
+    fx, fy = f[..., 0], f[..., 1]
+    return np.sqrt(fx * fx + fy * fy)
 
 
 _PRESETS = {
