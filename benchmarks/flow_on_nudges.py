@@ -35,6 +35,7 @@ from typing import Any
 import cv2
 import numpy as np
 from _tuning import map_trials, parse_seeds, trial_arguments
+from bench_flow import epe_map
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -107,7 +108,7 @@ def run_seed(job: tuple[str, int, str | None, dict[str, dict[str, Any]]]) -> dic
                 f = np.asarray(dis.calc(a, b, None), np.float32)
                 flows.append((k, f, (time.perf_counter() - t) * 1e3))
             for k, f, ms in flows:
-                err = np.hypot(*(f - gt).transpose(2, 0, 1))
+                err = epe_map(f, gt)
                 out[k]["moving"].append(float(err[mov].mean()))
                 if rim.any():
                     out[k]["rim"].append(float(err[rim].mean()))
