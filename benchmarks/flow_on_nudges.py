@@ -115,7 +115,10 @@ def run_seed(job: tuple[str, int, str | None, dict[str, dict[str, Any]]]) -> dic
                 out[k]["ms"].append(ms)
             return result
 
-    run_nudgeseg(robot, Probe(), config=NudgeSegConfig(), seed=seed)
+    try:
+        run_nudgeseg(robot, Probe(), config=NudgeSegConfig(), seed=seed)
+    finally:
+        world.close()
     return out
 
 

@@ -448,3 +448,29 @@ def test_the_servo_on_floats_moves_the_world_exactly_as_the_array_law(
 
     floats, array = pushed(False), pushed(True)
     assert np.array_equal(floats, array)
+
+
+@pytest.mark.parametrize("how", ["close", "collect"])
+def test_closing_one_scene_leaves_another_scenes_frames_live(how: str) -> None:
+    # Freeing a renderer once deleted the GL objects of whichever context was current:
+    # the other scene then returned its previous frame for every new view.
+    import gc
+
+    other = _world("rocks", 3)
+    other.render(other.config.camera.viewing_pose())
+    world = _world("rocks", 4)
+    pose = world.config.camera.viewing_pose()
+    before = world.render(pose).rgb
+    moved = pose.copy()
+    moved[0, 3] += 0.02
+    if how == "close":
+        other.close()
+    else:
+        del other
+        gc.collect()
+    after = world.render(moved).rgb
+    assert not np.array_equal(after, before)
+    fresh = _world("rocks", 4)
+    np.testing.assert_array_equal(after, fresh.render(moved).rgb)
+    fresh.close()
+    world.close()

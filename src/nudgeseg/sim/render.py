@@ -104,9 +104,19 @@ class OffscreenRenderer:
         return (d / (zbuf.astype(np.float64) + c)).astype(np.float32)
 
     def close(self) -> None:
-        """Free the GL context."""
+        """Free the GL context (and leave whichever context was current as it was).
+
+        ``MjrContext.free`` deletes its textures, buffers and framebuffers by their GL
+        names in the *current* context, and every context numbers its objects from 1.
+        Freed while another renderer's context was current, it deleted that renderer's
+        offscreen framebuffer instead of its own, and from then on the other renderer
+        read back its last image for every new frame: a scene closed (or garbage
+        collected) while another was rendering froze the other's frames. So it is freed
+        with its own context current, and the previous one is restored.
+        """
         if self._gl is not None:
-            self._ctx.free()
+            with self._gl.as_current():
+                self._ctx.free()
             self._gl.free()
             self._gl = None  # type: ignore[assignment]
 
