@@ -42,8 +42,13 @@ class ToolConfig:
     # to find the object (a guarded move). An image point lifted to the table lies behind
     # what it sees, by the object's height times the tangent of the viewing angle: 10-27
     # cm for the taller YCB boxes at the YCB camera's 30 degree tilt, measured by ray
-    # casts along the pushes that touched nothing with the earlier 6 cm limit.
-    max_approach_m: float = 0.3
+    # casts along the pushes that touched nothing with the earlier 6 cm limit. 30 cm still
+    # missed pushes whose start, lifted from the top rim of a tall box near the view's
+    # far edge, lay 45-50 cm short of the first object on the line (ray casts, YCB
+    # tuning seed 2); at 50 cm, YCB tuning seeds 0-59: pushes touching nothing 3.9 ->
+    # 2.3 %, YCB-attached 4.4 -> 3.8 %, scores unchanged (IoU -0.003 +- 0.006, +0.000 +-
+    # 0.010; 51 and 55 of 60 trials the same).
+    max_approach_m: float = 0.5
 
     def validate(self) -> None:
         """Raise ValueError naming the first bad value."""
