@@ -92,7 +92,9 @@ def texture_energy(image: NDArray[np.uint8], *, radius_px: int = 3) -> NDArray[n
         raise ValueError(f"radius_px must be >= 0, got {radius_px}")
     gx = cv2.Sobel(img, cv2.CV_32F, 1, 0)
     gy = cv2.Sobel(img, cv2.CV_32F, 0, 1)
-    mag = cv2.magnitude(gx, gy)
+    # numpy, not cv2.magnitude, whose last bit moves with the buffers' addresses
+    # (flow.flow_magnitude).
+    mag = np.sqrt(gx * gx + gy * gy)
     if radius_px == 0:
         return np.asarray(mag, np.float32)
     side = 2 * radius_px + 1

@@ -332,7 +332,9 @@ def _forward_map(
         tv = np.rint(fy + vi.astype(np.float32)).astype(np.int64)
     inside = (tu >= 0) & (tu < w) & (tv >= 0) & (tv < h)
     target = np.where(inside, tv * w + tu, -1)
-    magnitude = np.hypot(fx, fy).ravel() if fx.size == 0 else cv2.magnitude(fx, fy).ravel()
+    # numpy, not cv2.magnitude, whose last bit moves with the buffers' addresses
+    # (flow.flow_magnitude): the collision keys must not depend on the process's history.
+    magnitude = np.sqrt(fx * fx + fy * fy).ravel()
     key = np.rint(64.0 * magnitude).astype(np.int64) * n + idx
     if sources is None:
         return ForwardMap((h, w), target, key)
