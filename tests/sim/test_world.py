@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import gc
 import json
 from pathlib import Path
 
@@ -454,8 +455,6 @@ def test_the_servo_on_floats_moves_the_world_exactly_as_the_array_law(
 def test_closing_one_scene_leaves_another_scenes_frames_live(how: str) -> None:
     # Freeing a renderer once deleted the GL objects of whichever context was current:
     # the other scene then returned its previous frame for every new view.
-    import gc
-
     other = _world("rocks", 3)
     other.render(other.config.camera.viewing_pose())
     world = _world("rocks", 4)
