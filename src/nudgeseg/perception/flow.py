@@ -241,7 +241,7 @@ class DISConfig:
     # Gradient-descent iterations of each patch in :meth:`DISFlow.estimate_crop` (None =
     # the preset's, 12 for ultrafast); the active step's full-frame calls keep the
     # preset's. 25 lowers the end-point error on the nudges' crops (YCB tuning seeds 0-9
-    # 3.92 -> 3.70 px, benchmarks/flow_on_nudges.py) but not the method's error
+    # 1.53 -> 1.29 px, benchmarks/flow_on_nudges.py) but not the method's error
     # everywhere: tuning seeds 0-99, IoU Rocks +0.029, YCB -0.005, YCB-attached -0.012
     # (DR75 -5.8 points), so it stays off (docs/issue10.md).
     crop_gradient_iterations: int | None = None
