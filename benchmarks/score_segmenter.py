@@ -120,12 +120,18 @@ def _calls(path: Path) -> list[dict[str, Any]]:
 
 
 def _make_segmenter(spec: str | None, overrides: dict[str, Any]) -> Any:
-    from nudgeseg.perception.cluster import ClusterConfig
+    from nudgeseg.perception.loop import NudgeSegConfig
     from nudgeseg.perception.segmenter import DBSCANSegmenter
 
     if spec is None:
+        # As run_nudgeseg makes it: the method's cluster settings and smallest segment
+        # (the segmenter's own default area, 800 px, is twice the method's).
+        method = NudgeSegConfig()
         try:
-            return DBSCANSegmenter(dataclasses.replace(ClusterConfig(), **overrides))
+            return DBSCANSegmenter(
+                dataclasses.replace(method.cluster, **overrides),
+                min_area_px=method.min_object_area_px,
+            )
         except TypeError as exc:
             raise SystemExit(f"--set names a field ClusterConfig lacks: {exc}") from None
     module, _, name = spec.partition(":")
