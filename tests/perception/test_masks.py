@@ -21,6 +21,7 @@ from nudgeseg.perception.masks import (
     merge_by_motion,
     overlap_matrix,
     relabel_sequential,
+    rim_contact,
     solidity,
     warp_flow,
     warp_labels,
@@ -440,6 +441,47 @@ def test_join_convex_joins_the_parts_of_a_convex_whole_unless_the_nudges_kept_th
     np.testing.assert_array_equal(join_convex(cut, MotionEvidence(), config=off), cut)
     with pytest.raises(ValueError, match="join_solidity"):
         MaskConfig(join_solidity=1.5)
+
+
+def test_join_contact_joins_a_ragged_sliver_lying_along_its_object_but_not_a_neighbour() -> None:
+    """A box whose top edge the clustering cut off as a ragged sliver (a 2 px strip with
+    teeth), the two seen moving in the same nudge: the union is less convex than the
+    box, so the solidity rule leaves them apart, but most of the sliver's rim lies along
+    the box, so join_contact joins them. Not without a nudge that moved both, nor with
+    any evidence of two bodies. Two boxes side by side (an L) touch along one side of
+    the smaller: kept apart."""
+    body = _box(20, 60, 20, 80)
+    sliver = _box(18, 20, 20, 80)
+    for c in range(20, 80, 6):
+        sliver[14:18, c : c + 3] = True
+    cut = _labels(body, sliver)
+    solid = dataclasses.replace(CFG, join_solidity=0.85)
+    assert solidity(body | sliver) < solidity(body)  # the solidity rule fails ...
+    np.testing.assert_array_equal(join_convex(cut, MotionEvidence(), config=solid), cut)
+    assert rim_contact(body, sliver, reach_px=CFG.adjacency_px) >= 0.5  # ... contact holds
+    cfg = dataclasses.replace(solid, join_contact=0.4)
+    together = MotionEvidence(history={1: (0, 1), 2: (-1, 1)}, n_nudges=2)
+    assert solidity(body | sliver) >= cfg.join_contact_solidity
+    joined = join_convex(cut, together, config=cfg)
+    assert joined.max() == 1
+    np.testing.assert_array_equal(joined == 1, body | sliver)
+    low, high = _box(40, 60, 20, 50), _box(10, 60, 50, 80)
+    assert rim_contact(low, high, reach_px=CFG.adjacency_px) < 0.4
+    ell = _labels(low, high)
+    np.testing.assert_array_equal(join_convex(ell, together, config=cfg), ell)
+    for ev in (
+        MotionEvidence(),  # never seen moving in one nudge
+        MotionEvidence(history={1: (1, 1), 2: (0, 1)}, n_nudges=2),
+        MotionEvidence(distinct={(1, 2)}, history=together.history, n_nudges=2),
+        MotionEvidence(apart={(1, 2): 1.0}, history=together.history, n_nudges=2),
+    ):
+        np.testing.assert_array_equal(join_convex(cut, ev, config=cfg), cut)
+    # the addition switched off (join_solidity None) switches the contact rule off too
+    off = dataclasses.replace(cfg, join_solidity=None)
+    np.testing.assert_array_equal(join_convex(cut, together, config=off), cut)
+    assert rim_contact(np.zeros((H, W), bool), body, reach_px=3) == 0.0
+    with pytest.raises(ValueError, match="join_contact"):
+        MaskConfig(join_contact=0.0)
 
 
 def test_neighbours_that_moved_differently_stay_apart_for_good() -> None:

@@ -115,6 +115,7 @@ __all__ = [
     "relabel_sequential",
     "MotionEvidence",
     "join_convex",
+    "rim_contact",
     "solidity",
     "merge_by_motion",
     "regularize",
@@ -188,6 +189,18 @@ class MaskConfig:
     # +0.001 GrassMoss, +0.002 Rocks, +0.006 ycb-more (docs/issue10.md).
     join_solidity: float | None = 0.85
     join_max_apart: float = 1.0
+    # Also joined (None = off): a touching pair with that same lack of evidence whose
+    # smaller segment has at least this share of its rim within adjacency_px of the
+    # other, however convex the union. A face or a sliver that the clustering cut off
+    # an object lies along it (the union's solidity then often falls below the bound:
+    # the sliver is ragged); two objects side by side touch along one side. YCB tuning
+    # seeds 0-39, the touching final pairs no nudge showed apart: of 54 pairs of one
+    # object 15 had a share >= 0.4, of 22 pairs of two objects none (at most 0.39).
+    # The pair must also have moved in one nudge at least once, and its union's
+    # solidity be at least join_contact_solidity (GrassMoss and YCB-attached seeds
+    # 0-59 had 7 pairs of two objects with a share >= 0.4; these two tests leave 2).
+    join_contact: float | None = None
+    join_contact_solidity: float = 0.8
 
     def __post_init__(self) -> None:
         if not 0.0 < self.tau_h < 1.0:
@@ -200,6 +213,12 @@ class MaskConfig:
             raise ValueError(f"assumed_apart_weight must be >= 0, got {self.assumed_apart_weight}")
         if self.join_solidity is not None and not 0.0 < self.join_solidity <= 1.0:
             raise ValueError(f"join_solidity must be in (0, 1] or None, got {self.join_solidity}")
+        if self.join_contact is not None and not 0.0 < self.join_contact <= 1.0:
+            raise ValueError(f"join_contact must be in (0, 1] or None, got {self.join_contact}")
+        if not 0.0 <= self.join_contact_solidity <= 1.0:
+            raise ValueError(
+                f"join_contact_solidity must be in [0, 1], got {self.join_contact_solidity}"
+            )
         if self.seam_band_px is not None and self.seam_band_px < 1:
             raise ValueError(f"seam_band_px must be >= 1 or None, got {self.seam_band_px}")
         if not self.distinct_strong_factor > 1.0:
@@ -1451,6 +1470,24 @@ def solidity(mask: NDArray[np.bool_]) -> float:
     return float(vs.size / max(cv2.contourArea(hull) + 0.5 * cv2.arcLength(hull, True), 1.0))
 
 
+def rim_contact(a: NDArray[np.bool_], b: NDArray[np.bool_], *, reach_px: int) -> float:
+    """The share of the smaller mask's rim (its pixels with a neighbour outside it, of
+    8) that lies within ``reach_px`` of the other mask; 0 for an empty mask."""
+    small, big = (a, b) if np.count_nonzero(a) <= np.count_nonzero(b) else (b, a)
+    # Outside the array counts as outside the mask: a mask cut by the array's edge
+    # (the callers pass a bounding box) has its rim there too.
+    inner = cv2.erode(
+        small.view(np.uint8),
+        np.ones((3, 3), np.uint8),
+        borderType=cv2.BORDER_CONSTANT,
+        borderValue=0,
+    )
+    rim = small & (inner == 0)
+    size = 2 * reach_px + 1
+    near = cv2.dilate(big.view(np.uint8), np.ones((size, size), np.uint8)) > 0
+    return float(np.count_nonzero(rim & near)) / max(float(np.count_nonzero(rim)), 1.0)
+
+
 def join_convex(
     labels: NDArray[np.uint16],
     evidence: MotionEvidence,
@@ -1468,8 +1505,12 @@ def join_convex(
     (within ``adjacency_px``) are joined when the union's :func:`solidity` is at least
     ``join_solidity`` and at least either part's, the pair has no strong evidence of two
     bodies (``evidence.distinct`` or one observed to move while the other stayed) and
-    less than ``join_max_apart`` of weak evidence; until no pair qualifies. Labels are
-    those of ``evidence`` (the loop's hypothesis); the result is renumbered 1..K.
+    less than ``join_max_apart`` of weak evidence; until no pair qualifies. With
+    ``join_contact``, such a pair is also joined when the smaller segment lies along the
+    other for at least that share of its rim (:func:`rim_contact`): a face or sliver
+    cut off an object, whose ragged edge keeps the union's solidity under the bound.
+    Labels are those of ``evidence`` (the loop's hypothesis); the result is renumbered
+    1..K.
     """
     labels = check_labels("labels", labels)
     th = config.join_solidity
@@ -1493,6 +1534,14 @@ def join_convex(
                     return True
         return False
 
+    def moved_together(a: int, b: int) -> bool:
+        for p in groups[a]:
+            for q in groups[b]:
+                hp, hq = evidence.history.get(p, ()), evidence.history.get(q, ())
+                if any(x == 1 and y == 1 for x, y in zip(hp, hq, strict=False)):
+                    return True
+        return False
+
     while True:
         best: tuple[float, int, int] | None = None
         for a, b in sorted(touching_pairs(out, reach_px=config.adjacency_px)):
@@ -1503,7 +1552,15 @@ def join_convex(
             win = out[box]
             sa, sb = solidity(win == a), solidity(win == b)
             su = solidity((win == a) | (win == b))
-            if su >= th and su >= max(sa, sb) and (best is None or su > best[0]):
+            ok = su >= th and su >= max(sa, sb)
+            if not ok and config.join_contact is not None:
+                ok = (
+                    su >= config.join_contact_solidity
+                    and moved_together(a, b)
+                    and rim_contact(win == a, win == b, reach_px=config.adjacency_px)
+                    >= config.join_contact
+                )
+            if ok and (best is None or su > best[0]):
                 best = (su, a, b)
         if best is None:
             return relabel_sequential(out)
