@@ -593,22 +593,3 @@ def _cmdline(pid: int) -> str:
         return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
     except OSError:
         return ""
-
-
-@pytest.mark.parametrize("preset", [None, "3"])
-def test_pool_workers_give_the_renderer_their_share_of_the_cores(preset: str | None) -> None:
-    # llvmpipe reads LP_NUM_THREADS when the worker makes its first GL context; without
-    # it every worker would rasterise on every core. A user's own setting wins.
-    env = {k: v for k, v in os.environ.items() if k != "LP_NUM_THREADS"}
-    if preset is not None:
-        env["LP_NUM_THREADS"] = preset
-    code = (
-        "import os\n"
-        "from nudgeseg.eval.runner import _pool_init\n"
-        "_pool_init(1)\n"
-        "print(os.environ['LP_NUM_THREADS'])\n"
-    )
-    out = subprocess.run(
-        [sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True
-    )
-    assert out.stdout.strip() == (preset or "1")

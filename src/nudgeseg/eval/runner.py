@@ -528,12 +528,6 @@ def _pool_init(threads: int, parent: int | None = None) -> None:
     os.environ.setdefault("MUJOCO_GL", "egl")
     # torch (the learned flows) reads this when a trial first imports it
     os.environ.setdefault("OMP_NUM_THREADS", str(threads))
-    # Mesa's llvmpipe (MuJoCo's offscreen renderer here) rasterises with one thread per
-    # core unless told otherwise, read when the worker's first GL context is made. Two
-    # workers on two cores then run four render threads: a YCB frame took 205 ms a
-    # worker against 178 ms with one thread each (two processes rendering at once, the
-    # 2-core AMD EPYC). The pixels are the same to the bit for any thread count.
-    os.environ.setdefault("LP_NUM_THREADS", str(threads))
     import cv2
 
     cv2.setNumThreads(threads)
