@@ -19,6 +19,12 @@ trajectories out of the comparison:
   whose object already has a better one). ``same`` counts the calls that gave exactly
   the recorded clusters (all of them for the default: the replay is exact).
 
+``score --flow`` hands the segmenter another flow on the same calls: the simulator's
+(``oracle``, recorded with the calls), that flow smoothed or made noisy, the exact flow
+with DIS's valid mask or the reverse, or DIS again with other settings (``dis:{}``
+gives the recorded flow back). It tells what in a flow the segmenter needs, free of the
+trajectories' noise (docs/issue10.md, "What exact flow gives each nudge").
+
 These are per-nudge scores of the segmenter alone; the loop carries, merges and
 verifies the clusters over many nudges, so a per-nudge gain need not survive into the
 final masks (check with ``tune_nudgeseg.py``). Ground truth is read here, in a
@@ -28,6 +34,7 @@ benchmark, to score; no method sees it.
         --ycb-dir ../shared/data/ycb --dir /tmp/calls [--workers 2]
     python benchmarks/score_segmenter.py score --dir /tmp/calls \\
         [--set '{"second_pass_grid_step": 2}'] [--segmenter mymodule:make] [--workers 2]
+        [--flow oracle | oracle-blur:2 | dis:'{"crop_gradient_iterations": 25}' | ...]
 """
 
 from __future__ import annotations
@@ -42,8 +49,10 @@ import json
 import os
 from collections.abc import Callable
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
+import cv2
 import numpy as np
 from _tuning import map_trials, parse_seeds
 
@@ -95,6 +104,9 @@ def _record_one(job: tuple[str, int, str | None, str]) -> str:
         poses_i, poses_j = o.oracle.object_poses(c["bi"]), o.oracle.object_poses(c["ai"])
         moved = moved_between(poses_i, poses_j, config=bounds).tolist()
         arrays[f"{i}_gt"] = o.oracle.labels(c["bi"])[c["box"]]
+        gt_flow, gt_valid = o.oracle.flow(c["bi"], c["ai"])
+        arrays[f"{i}_gtflow"] = gt_flow[c["box"]].astype(np.float32)
+        arrays[f"{i}_gtvalid"] = gt_valid[c["box"]]
         for name in ("before", "after", "flow", "labels"):
             arrays[f"{i}_{name}"] = c[name]
         if c["valid"] is not None:
@@ -114,6 +126,9 @@ def _calls(path: Path) -> list[dict[str, Any]]:
                 "moved": m["moved"],
                 **{n: z[f"{i}_{n}"] for n in ("gt", "before", "after", "flow", "labels")},
                 "valid": z[f"{i}_valid"] if f"{i}_valid" in z else None,
+                # recordings made before the ground-truth flow was recorded have none
+                "gtflow": z[f"{i}_gtflow"] if f"{i}_gtflow" in z else None,
+                "gtvalid": z[f"{i}_gtvalid"] if f"{i}_gtvalid" in z else None,
             }
             for i, m in enumerate(meta)
         ]
@@ -139,14 +154,139 @@ def _make_segmenter(spec: str | None, overrides: dict[str, Any]) -> Any:
     return factory()
 
 
-def _score_one(job: tuple[str, str | None, str]) -> tuple[str, dict[str, float]]:
-    path, spec, overrides = job
+#: The flows ``score --flow`` can hand the segmenter instead of the recorded one.
+FLOWS = (
+    "recorded: the flow and valid mask the loop had (DIS, the default method's); exact",
+    "oracle: the simulator's flow, valid as the oracle-flow method's (its rho <= 2 px)",
+    "oracle+dis-valid: the simulator's flow with the recorded (DIS forward-backward) valid",
+    "dis+oracle-valid: the recorded flow with the oracle's valid",
+    "dis+occlusion: the recorded valid less what the truth marks occluded",
+    "dis+edges: the recorded valid less the oracle's motion-boundary band",
+    "oracle-blur:S: the simulator's flow smoothed by a Gaussian of S px, oracle's valid",
+    "oracle-noise:S: the simulator's flow plus Gaussian noise of S px a component",
+    "backend:NAME: the flow backend NAME (e.g. learned-rho) on the recorded crops",
+    "recorded+backend-valid:NAME: the recorded flow with backend NAME's valid mask",
+    "recorded-blur:S: the recorded flow smoothed by a Gaussian of S px, its valid",
+    "recorded-median:K: the recorded flow median-filtered over K x K px (K 3 or 5)",
+    "dis+both: the recorded valid and the oracle's together",
+    "dis:JSON: DIS again on the recorded crops with DISConfig overrides, e.g. dis:{}; "
+    'the keys "_bound" (rho bound of the valid mask, px) and "_jump" (leave out pixels '
+    "within 1 px of a flow step above this, px) change the valid mask",
+)
+
+
+#: The --flow kinds that read the recorded ground-truth flow.
+_EXACT_KINDS = (
+    "oracle",
+    "oracle+dis-valid",
+    "dis+oracle-valid",
+    "dis+occlusion",
+    "dis+both",
+    "dis+edges",
+    "oracle-blur",
+    "oracle-noise",
+)
+_BACKENDS: dict[str, Any] = {}  # flow backends of --flow backend:NAME, built once a worker
+
+
+def _oracle_valid(flow: np.ndarray, gt_valid: np.ndarray) -> np.ndarray:
+    """The valid mask the loop gives the segmenter with ``--flow oracle``: the oracle
+    backend's rho (its flow's jumps, invalid where the truth has no correspondence)
+    under the method's bound."""
+    from nudgeseg.perception.flow import OracleFlow
+    from nudgeseg.perception.loop import NudgeSegConfig
+
+    frame = SimpleNamespace(image=np.zeros(flow.shape[:2], np.uint8), index=0)
+    rho = OracleFlow(lambda i, j: (flow, gt_valid)).estimate(frame, frame).uncertainty  # type: ignore[arg-type]
+    bound = NudgeSegConfig().max_flow_uncertainty
+    return rho <= (np.inf if bound is None else bound)
+
+
+def _flow_for(c: dict[str, Any], spec: str, index: int) -> tuple[np.ndarray, np.ndarray | None]:
+    """The flow and valid mask of the recorded call ``c`` under ``--flow spec``."""
+    if spec == "recorded":
+        return c["flow"], c["valid"]
+    if spec.startswith("dis:"):
+        from nudgeseg.perception.flow import DISConfig, DISFlow, rho_scale
+        from nudgeseg.perception.loop import NudgeSegConfig
+
+        settings = json.loads(spec[4:])
+        bound = settings.pop("_bound", NudgeSegConfig().max_flow_uncertainty)
+        jump = settings.pop("_jump", None)
+        dis = DISFlow(DISConfig(**settings))
+        box = (slice(None), slice(None))
+        fr = dis.estimate_crop(
+            SimpleNamespace(image=c["before"]),  # type: ignore[arg-type]
+            SimpleNamespace(image=c["after"]),  # type: ignore[arg-type]
+            box,
+        )
+        valid = None if bound is None else fr.uncertainty <= bound * rho_scale(dis)
+        if jump is not None:
+            from nudgeseg.perception.flow import _flow_jump
+            from nudgeseg.perception.morphology import disk
+
+            steep = cv2.dilate(_flow_jump(fr.flow), disk(1)) > float(jump)
+            valid = ~steep if valid is None else valid & ~steep
+        return fr.flow, valid
+    kind, _, value = spec.partition(":")
+    if kind in ("backend", "recorded+backend-valid"):
+        from nudgeseg.perception.flow import make_flow_estimator, rho_scale
+        from nudgeseg.perception.loop import NudgeSegConfig
+
+        if value not in _BACKENDS:
+            _BACKENDS[value] = make_flow_estimator(value)
+        est = _BACKENDS[value]
+        fr = est.estimate_images(c["before"], c["after"])  # type: ignore[attr-defined]
+        bound = NudgeSegConfig().max_flow_uncertainty
+        valid = None if bound is None else fr.uncertainty <= bound * rho_scale(est)
+        return (fr.flow if kind == "backend" else c["flow"]), valid
+    if kind in ("recorded-blur", "recorded-median"):
+        f = c["flow"]
+        if kind == "recorded-blur":
+            sigma = float(value)
+            out = [cv2.GaussianBlur(f[..., i], (0, 0), sigma) for i in range(2)]
+        else:
+            out = [cv2.medianBlur(np.ascontiguousarray(f[..., i]), int(value)) for i in range(2)]
+        return np.dstack(out).astype(np.float32), c["valid"]
+    if kind not in _EXACT_KINDS:
+        raise SystemExit(f"unknown --flow {spec!r}; one of:\n  " + "\n  ".join(FLOWS))
+    if c["gtflow"] is None:
+        raise SystemExit(f"--flow {spec} needs the ground-truth flow; record again")
+    gt, gt_valid = c["gtflow"], c["gtvalid"]
+    exact_valid = _oracle_valid(gt, gt_valid)
+    if spec == "oracle":
+        return gt, exact_valid
+    if spec == "oracle+dis-valid":
+        return gt, c["valid"]
+    if spec == "dis+oracle-valid":
+        return c["flow"], exact_valid
+    rec_valid = np.ones(gt_valid.shape, bool) if c["valid"] is None else c["valid"]
+    if spec == "dis+occlusion":
+        return c["flow"], rec_valid & gt_valid
+    if spec == "dis+both":
+        return c["flow"], rec_valid & exact_valid
+    if spec == "dis+edges":
+        return c["flow"], rec_valid & (exact_valid | ~gt_valid)
+    if kind == "oracle-blur":
+        sigma = float(value)
+        blurred = np.dstack([cv2.GaussianBlur(gt[..., i], (0, 0), sigma) for i in range(2)])
+        return blurred.astype(np.float32), exact_valid
+    if kind == "oracle-noise":
+        rng = np.random.default_rng(index)
+        noisy = gt + rng.normal(0.0, float(value), gt.shape)
+        return noisy.astype(np.float32), exact_valid
+    raise SystemExit(f"unknown --flow {spec!r}; one of:\n  " + "\n  ".join(FLOWS))
+
+
+def _score_one(job: tuple[str, str | None, str, str]) -> tuple[str, dict[str, float]]:
+    path, spec, overrides, flow_spec = job
     seg = _make_segmenter(spec, json.loads(overrides))
     t: dict[str, float] = dict.fromkeys(
         ("calls", "same", "objects", "iou", "d50", "d75", "clusters", "merged", "fragments"), 0
     )
-    for c in _calls(Path(path)):
-        labels = seg.segment(c["before"], c["after"], c["flow"], valid=c["valid"]).labels
+    for index, c in enumerate(_calls(Path(path))):
+        flow, valid = _flow_for(c, flow_spec, index)
+        labels = seg.segment(c["before"], c["after"], flow, valid=valid).labels
         gt = c["gt"].astype(np.int64)
         t["calls"] += 1
         t["same"] += bool(np.array_equal(labels, c["labels"]))
@@ -187,6 +327,12 @@ def main() -> None:
     sc = sub.add_parser("score", help="score a segmenter on the recorded nudges")
     sc.add_argument("--set", default="{}", help="JSON overrides of ClusterConfig")
     sc.add_argument("--segmenter", help="module:factory returning your MotionSegmenter")
+    sc.add_argument(
+        "--flow",
+        default="recorded",
+        help="the flow handed to the segmenter (default: the recorded one); one of: "
+        + "; ".join(FLOWS),
+    )
     for p in (rec, sc):
         p.add_argument("--dir", required=True, help="folder of the recorded trials")
         p.add_argument("--workers", type=int, default=2)
@@ -207,7 +353,7 @@ def main() -> None:
         raise SystemExit(f"--set is not JSON: {args.set!r} ({exc})") from None
     totals: dict[str, dict[str, float]] = {}
     for name, t in map_trials(
-        _score_one, [(f, args.segmenter, args.set) for f in files], args.workers
+        _score_one, [(f, args.segmenter, args.set, args.flow) for f in files], args.workers
     ):
         acc = totals.setdefault(name, dict.fromkeys(t, 0))
         for key, value in t.items():
