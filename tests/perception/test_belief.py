@@ -51,6 +51,33 @@ def test_a_segment_is_confirmed_once_it_moved_as_one_body_after_it_was_revealed(
     assert strict.confirmed() == frozenset()
 
 
+def test_with_confirm_isolated_reveal_a_convex_segment_revealed_touching_none_is_confirmed() -> (
+    None
+):
+    labels = np.zeros((H, W), np.uint16)
+    labels[_box(20, 60, 20, 60)] = 1  # a box on its own
+    labels[_box(20, 60, 100, 180)] = 2  # an L of two boxes pushed as one: not convex
+    labels[_box(60, 100, 100, 130)] = 2
+    labels[_box(100, 140, 20, 60)] = 3  # touches 4, never seen apart from it
+    labels[_box(100, 140, 61, 90)] = 4
+    events = [_ev(k, "created", ()) for k in (1, 2, 3, 4)]
+    seen_apart = frozenset({1, 2})
+
+    def confirmed(config: BeliefConfig, independent: frozenset[int] | None) -> frozenset[int]:
+        b = PileBelief.empty((H, W), config)
+        b.observe(labels, events, labels, contact=True, independent=independent)
+        return b.confirmed()
+
+    assert confirmed(BeliefConfig(), seen_apart) == frozenset()  # default: a reveal is no test
+    on = BeliefConfig(confirm_isolated_reveal=True)  # solidity bound 0.92
+    assert confirmed(on, seen_apart) == {1}
+    assert confirmed(on, None) == frozenset()  # no evidence of independence: none
+    lax = BeliefConfig(confirm_isolated_reveal=True, isolated_min_solidity=0.0)
+    assert confirmed(lax, seen_apart) == {1, 2}
+    with pytest.raises(ValueError, match="isolated_min_solidity"):
+        BeliefConfig(isolated_min_solidity=1.5)
+
+
 def test_a_disruptive_nudge_puts_the_segments_near_its_lost_flow_back_in_question() -> None:
     b = PileBelief.empty((H, W))
     labels = np.zeros((H, W), np.uint16)

@@ -40,6 +40,7 @@ from nudgeseg.perception.masks import (
     ForwardMap,
     SegmentEvent,
     iou_matrix,
+    solidity,
     warp_mask,
     warp_values,
 )
@@ -69,6 +70,16 @@ class BeliefConfig:
     # 10.5) but GrassMoss 0.723 against 0.740 and ycb-more 0.370 against 0.403, so 0.8.
     confirm_moves: int = 1
     stable_iou: float | None = 0.8
+    # Addition, off by default: a segment revealed by a nudge (created, not split off or
+    # merged) that touches no segment it was not seen apart from counts its revealing
+    # move as one confirmation: nothing beside it moved with it, so the nudge that
+    # showed it was already a test of it on its own. Only if its mask's solidity (area
+    # over its convex hull's) is at least isolated_min_solidity: a cluster of several
+    # objects pushed as one is seldom convex. Tuning seeds 0-59: Rocks -0.7 nudges at
+    # 0.92 with IoU +0.010, the YCB sequences about as before (docs/issue10.md,
+    # "Confirming a segment revealed on its own").
+    confirm_isolated_reveal: bool = False
+    isolated_min_solidity: float = 0.92
     # Push length factor after each push that touched something and showed no motion,
     # and its cap.
     retry_distance_factor: float = 2.0
@@ -91,6 +102,10 @@ class BeliefConfig:
             )
         if self.stable_iou is not None and not 0.0 < self.stable_iou <= 1.0:
             raise ValueError(f"stable_iou must be in (0, 1] or None, got {self.stable_iou}")
+        if not 0.0 <= self.isolated_min_solidity <= 1.0:
+            raise ValueError(
+                f"isolated_min_solidity must be in [0, 1], got {self.isolated_min_solidity}"
+            )
         if self.confirm_moves < 0:
             raise ValueError(f"confirm_moves must be >= 0, got {self.confirm_moves}")
         if not 1.0 <= self.retry_distance_factor <= self.max_retry_factor:
@@ -272,7 +287,8 @@ class PileBelief:
         """
         moving = clusters > 0
         self.moved |= moving
-        self._confirm(events, self._stability(previous, labels), target, independent)
+        alone = self._revealed_alone(events, labels, independent)
+        self._confirm(events, self._stability(previous, labels), target, independent, alone)
         cfg = self.config
         if moving.any() or not contact:
             self.retry_factor = 1.0
@@ -286,6 +302,29 @@ class PileBelief:
             )
             for k in np.unique(labels[near & (labels > 0)]):
                 self.confirmations[int(k)] = 0
+
+    def _revealed_alone(
+        self,
+        events: Sequence[SegmentEvent],
+        labels: NDArray[np.uint16],
+        independent: frozenset[int] | None,
+    ) -> frozenset[int]:
+        """With ``confirm_isolated_reveal``: the segments this nudge revealed (created,
+        no parent) that touch no segment they were not seen apart from and whose mask is
+        as convex as one object's (solidity at least ``isolated_min_solidity``: a cluster
+        of several objects pushed as one is seldom convex)."""
+        cfg = self.config
+        if not cfg.confirm_isolated_reveal or independent is None:
+            return frozenset()
+        new = [e.label for e in events if e.action == "created" and not e.parents]
+        out = set()
+        for k in new:
+            if k not in independent:
+                continue
+            box = bounding_box(labels == k, margin_px=1)
+            if box is not None and solidity(labels[box] == k) >= cfg.isolated_min_solidity:
+                out.add(k)
+        return frozenset(out)
 
     def _stability(
         self, previous: NDArray[np.uint16] | None, labels: NDArray[np.uint16]
@@ -302,8 +341,11 @@ class PileBelief:
         stability: dict[tuple[int, int], float] | None = None,
         target: int = 0,
         independent: frozenset[int] | None = None,
+        alone: frozenset[int] = frozenset(),
     ) -> None:
-        """New confirmation counts from the refinement's events (module docstring)."""
+        """New confirmation counts from the refinement's events (module docstring);
+        ``alone``: segments revealed in this nudge whose reveal counts as a move
+        (``confirm_isolated_reveal``, see :meth:`_revealed_alone`)."""
         children: dict[int, int] = {}
         for e in events:
             for p in e.parents:
@@ -311,7 +353,8 @@ class PileBelief:
         out: dict[int, int] = {}
         for e in events:
             if len(e.parents) != 1 or children[e.parents[0]] != 1 or e.action == "split":
-                out[e.label] = 0  # revealed, split off or merged in this nudge
+                # revealed, split off or merged in this nudge
+                out[e.label] = 1 if e.label in alone else 0
                 continue
             before = self.confirmations.get(e.parents[0], 0)
             stable = stability is None or (
