@@ -202,79 +202,87 @@ def _oracle_valid(flow: np.ndarray, gt_valid: np.ndarray) -> np.ndarray:
     return rho <= (np.inf if bound is None else bound)
 
 
-def _flow_for(c: dict[str, Any], spec: str, index: int) -> tuple[np.ndarray, np.ndarray | None]:
-    """The flow and valid mask of the recorded call ``c`` under ``--flow spec``."""
-    if spec == "recorded":
-        return c["flow"], c["valid"]
-    if spec.startswith("dis:"):
-        from nudgeseg.perception.flow import DISConfig, DISFlow, rho_scale
-        from nudgeseg.perception.loop import NudgeSegConfig
+def _bounded(fr: Any, estimator: Any, bound: float | None) -> np.ndarray | None:
+    """The valid mask the loop makes of a flow result: rho under ``bound`` times the
+    backend's ``rho_scale``; None without a bound."""
+    from nudgeseg.perception.flow import rho_scale
 
-        settings = json.loads(spec[4:])
-        bound = settings.pop("_bound", NudgeSegConfig().max_flow_uncertainty)
+    return None if bound is None else fr.uncertainty <= bound * rho_scale(estimator)
+
+
+def _rerun(c: dict[str, Any], kind: str, value: str) -> tuple[np.ndarray, np.ndarray | None]:
+    """``dis:JSON``, ``backend:NAME``, ``recorded+backend-valid:NAME``: a flow backend
+    run again on the recorded crops."""
+    from nudgeseg.perception.flow import DISConfig, DISFlow, _flow_jump, make_flow_estimator
+    from nudgeseg.perception.loop import NudgeSegConfig
+    from nudgeseg.perception.morphology import disk
+
+    bound = NudgeSegConfig().max_flow_uncertainty
+    if kind == "dis":
+        settings = json.loads(value)
+        bound = settings.pop("_bound", bound)
         jump = settings.pop("_jump", None)
         dis = DISFlow(DISConfig(**settings))
-        box = (slice(None), slice(None))
         fr = dis.estimate_crop(
             SimpleNamespace(image=c["before"]),  # type: ignore[arg-type]
             SimpleNamespace(image=c["after"]),  # type: ignore[arg-type]
-            box,
+            (slice(None), slice(None)),
         )
-        valid = None if bound is None else fr.uncertainty <= bound * rho_scale(dis)
+        valid = _bounded(fr, dis, bound)
         if jump is not None:
-            from nudgeseg.perception.flow import _flow_jump
-            from nudgeseg.perception.morphology import disk
-
             steep = cv2.dilate(_flow_jump(fr.flow), disk(1)) > float(jump)
             valid = ~steep if valid is None else valid & ~steep
         return fr.flow, valid
-    kind, _, value = spec.partition(":")
-    if kind in ("backend", "recorded+backend-valid"):
-        from nudgeseg.perception.flow import make_flow_estimator, rho_scale
-        from nudgeseg.perception.loop import NudgeSegConfig
+    if value not in _BACKENDS:
+        _BACKENDS[value] = make_flow_estimator(value)
+    est = _BACKENDS[value]
+    fr = est.estimate_images(c["before"], c["after"])
+    return (fr.flow if kind == "backend" else c["flow"]), _bounded(fr, est, bound)
 
-        if value not in _BACKENDS:
-            _BACKENDS[value] = make_flow_estimator(value)
-        est = _BACKENDS[value]
-        fr = est.estimate_images(c["before"], c["after"])  # type: ignore[attr-defined]
-        bound = NudgeSegConfig().max_flow_uncertainty
-        valid = None if bound is None else fr.uncertainty <= bound * rho_scale(est)
-        return (fr.flow if kind == "backend" else c["flow"]), valid
-    if kind in ("recorded-blur", "recorded-median"):
-        f = c["flow"]
-        if kind == "recorded-blur":
-            sigma = float(value)
-            out = [cv2.GaussianBlur(f[..., i], (0, 0), sigma) for i in range(2)]
-        else:
-            out = [cv2.medianBlur(np.ascontiguousarray(f[..., i]), int(value)) for i in range(2)]
-        return np.dstack(out).astype(np.float32), c["valid"]
-    if kind not in _EXACT_KINDS:
-        raise SystemExit(f"unknown --flow {spec!r}; one of:\n  " + "\n  ".join(FLOWS))
+
+def _exact(
+    c: dict[str, Any], kind: str, value: str, index: int
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """The kinds of ``_EXACT_KINDS``: the recorded exact flow, or DIS's flow with masks
+    made from it."""
     if c["gtflow"] is None:
-        raise SystemExit(f"--flow {spec} needs the ground-truth flow; record again")
+        raise SystemExit(f"--flow {kind} needs the ground-truth flow; record again")
     gt, gt_valid = c["gtflow"], c["gtvalid"]
     exact_valid = _oracle_valid(gt, gt_valid)
-    if spec == "oracle":
-        return gt, exact_valid
-    if spec == "oracle+dis-valid":
-        return gt, c["valid"]
-    if spec == "dis+oracle-valid":
-        return c["flow"], exact_valid
     rec_valid = np.ones(gt_valid.shape, bool) if c["valid"] is None else c["valid"]
-    if spec == "dis+occlusion":
-        return c["flow"], rec_valid & gt_valid
-    if spec == "dis+both":
-        return c["flow"], rec_valid & exact_valid
-    if spec == "dis+edges":
-        return c["flow"], rec_valid & (exact_valid | ~gt_valid)
     if kind == "oracle-blur":
         sigma = float(value)
         blurred = np.dstack([cv2.GaussianBlur(gt[..., i], (0, 0), sigma) for i in range(2)])
         return blurred.astype(np.float32), exact_valid
     if kind == "oracle-noise":
         rng = np.random.default_rng(index)
-        noisy = gt + rng.normal(0.0, float(value), gt.shape)
-        return noisy.astype(np.float32), exact_valid
+        return (gt + rng.normal(0.0, float(value), gt.shape)).astype(np.float32), exact_valid
+    return {
+        "oracle": (gt, exact_valid),
+        "oracle+dis-valid": (gt, c["valid"]),
+        "dis+oracle-valid": (c["flow"], exact_valid),
+        "dis+occlusion": (c["flow"], rec_valid & gt_valid),
+        "dis+both": (c["flow"], rec_valid & exact_valid),
+        "dis+edges": (c["flow"], rec_valid & (exact_valid | ~gt_valid)),
+    }[kind]
+
+
+def _flow_for(c: dict[str, Any], spec: str, index: int) -> tuple[np.ndarray, np.ndarray | None]:
+    """The flow and valid mask of the recorded call ``c`` under ``--flow spec``."""
+    if spec == "recorded":
+        return c["flow"], c["valid"]
+    kind, _, value = spec.partition(":")
+    if kind in ("dis", "backend", "recorded+backend-valid"):
+        return _rerun(c, kind, value)
+    if kind in ("recorded-blur", "recorded-median"):
+        f = c["flow"]
+        if kind == "recorded-blur":
+            out = [cv2.GaussianBlur(f[..., i], (0, 0), float(value)) for i in range(2)]
+        else:
+            out = [cv2.medianBlur(np.ascontiguousarray(f[..., i]), int(value)) for i in range(2)]
+        return np.dstack(out).astype(np.float32), c["valid"]
+    if kind in _EXACT_KINDS:
+        return _exact(c, kind, value, index)
     raise SystemExit(f"unknown --flow {spec!r}; one of:\n  " + "\n  ".join(FLOWS))
 
 
