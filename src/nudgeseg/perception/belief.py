@@ -316,15 +316,14 @@ class PileBelief:
         cfg = self.config
         if not cfg.confirm_isolated_reveal or independent is None:
             return frozenset()
-        new = [e.label for e in events if e.action == "created" and not e.parents]
-        out = set()
-        for k in new:
-            if k not in independent:
-                continue
-            box = bounding_box(labels == k, margin_px=1)
-            if box is not None and solidity(labels[box] == k) >= cfg.isolated_min_solidity:
-                out.add(k)
-        return frozenset(out)
+        return frozenset(
+            e.label
+            for e in events
+            if e.action == "created"
+            and not e.parents
+            and e.label in independent
+            and solidity(labels == e.label) >= cfg.isolated_min_solidity
+        )
 
     def _stability(
         self, previous: NDArray[np.uint16] | None, labels: NDArray[np.uint16]
