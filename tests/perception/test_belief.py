@@ -68,8 +68,9 @@ def test_with_confirm_isolated_reveal_a_convex_segment_revealed_touching_none_is
         b.observe(labels, events, labels, contact=True, independent=independent)
         return b.confirmed()
 
-    assert confirmed(BeliefConfig(), seen_apart) == frozenset()  # default: a reveal is no test
-    on = BeliefConfig(confirm_isolated_reveal=True)  # solidity bound 0.92
+    off = BeliefConfig(confirm_isolated_reveal=False)
+    assert confirmed(off, seen_apart) == frozenset()  # off: a reveal is no test
+    on = BeliefConfig()  # the default: on, solidity bound 0.92
     assert confirmed(on, seen_apart) == {1}
     assert confirmed(on, None) == frozenset()  # no evidence of independence: none
     lax = BeliefConfig(confirm_isolated_reveal=True, isolated_min_solidity=0.0)

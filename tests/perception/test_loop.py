@@ -11,6 +11,7 @@ import pytest
 from fake_robot import FakeRobot
 
 import nudgeseg.perception as perception
+from nudgeseg.perception.belief import BeliefConfig
 from nudgeseg.perception.checks import MIN_OBJECT_AREA_PX
 from nudgeseg.perception.cluster import MotionSegmentation
 from nudgeseg.perception.flow import DISConfig, DISFlow, FlowResult
@@ -39,6 +40,11 @@ FAKE_CONFIG = NudgeSegConfig(
     # The scripted scenes below were laid out for the functions' smallest object (their
     # squares' slivers and corners fall under it); the method's own default is half.
     min_object_area_px=MIN_OBJECT_AREA_PX,
+    # The scripted blobs lie apart and are convex, so with the reveal counted as a
+    # confirmation (the default) the first nudge confirms every one of them and the run
+    # ends there; these tests are of the pushes and verification that come after it
+    # (tests/perception/test_belief.py tests the option itself).
+    belief=BeliefConfig(confirm_isolated_reveal=False),
 )
 
 

@@ -70,15 +70,16 @@ class BeliefConfig:
     # 10.5) but GrassMoss 0.723 against 0.740 and ycb-more 0.370 against 0.403, so 0.8.
     confirm_moves: int = 1
     stable_iou: float | None = 0.8
-    # Addition, off by default: a segment revealed by a nudge (created, not split off or
-    # merged) that touches no segment it was not seen apart from counts its revealing
-    # move as one confirmation: nothing beside it moved with it, so the nudge that
-    # showed it was already a test of it on its own. Only if its mask's solidity (area
-    # over its convex hull's) is at least isolated_min_solidity: a cluster of several
-    # objects pushed as one is seldom convex. Tuning seeds 0-59: Rocks -0.7 nudges at
-    # 0.92 with IoU +0.010, the YCB sequences about as before (docs/issue10.md,
-    # "Confirming a segment revealed on its own").
-    confirm_isolated_reveal: bool = False
+    # Addition (part of belief-verification; the paper has no per-segment belief): a
+    # segment revealed by a nudge (created, not split off or merged) that touches no
+    # segment it was not seen apart from counts its revealing move as one confirmation:
+    # nothing beside it moved with it, so the nudge that showed it was already a test of
+    # it on its own. Only if its mask's solidity (area over its convex hull's) is at
+    # least isolated_min_solidity: a cluster of several objects pushed as one is seldom
+    # convex (without the bound YCB-attached lost 5.9 DR75 points). Tuning seeds 0-99 at
+    # 0.92, paired: 0.2-0.7 fewer nudges on every sequence, IoU within +-0.01
+    # (docs/issue10.md, "Confirming a segment revealed on its own").
+    confirm_isolated_reveal: bool = True
     isolated_min_solidity: float = 0.92
     # Push length factor after each push that touched something and showed no motion,
     # and its cap.
