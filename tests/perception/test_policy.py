@@ -8,7 +8,9 @@ import pytest
 from nudgeseg.perception.policy import (
     KAPPA_EPS,
     NoSegmentError,
+    NudgeDecision,
     PolicyConfig,
+    _sheared,
     boundary_point,
     choose_nudge,
     cluster_statistics,
@@ -206,3 +208,33 @@ def test_bad_config_and_mask_raise() -> None:
         PolicyConfig(kind="greedy")  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="tau_kappa"):
         PolicyConfig(tau_kappa=0.5)
+
+
+def test_with_shear_tied_a_segment_touching_a_tied_neighbour_is_pushed_along_the_contact() -> (
+    None
+):
+    """Two boxes side by side touching along a vertical line (x = 100), a third just
+    above the left box and a large fourth further down: the left box is pushed along
+    the line it shares with the right one, from the end where the tool lands on the
+    table (below it), not from the pile's far side (above it, on the third box)."""
+    labels = np.zeros((H, W), np.uint16)
+    labels[30:70, 60:100] = 1
+    labels[30:70, 100:140] = 2
+    labels[5:28, 60:100] = 3  # touches 1 too, but was seen apart from it
+    labels[80:118, :] = 4  # pulls the pile's centre down
+    eigen = NudgeDecision(1, 4.0, np.array([50.0, 50.0]), np.array([1.0, 0.0]), "x", 0.005)
+    config = PolicyConfig(shear_tied=True, boundary_offset_px=5.0)
+    d = _sheared(eigen, labels, frozenset({(1, 2)}), config)
+    assert d.reason == "x_sheared" and d.label == 1
+    np.testing.assert_allclose(d.direction_px, [0.0, -1.0], atol=1e-6)
+    assert 70 <= d.point_px[1] < 80
+    assert labels[int(round(d.point_px[1])), int(round(d.point_px[0]))] == 0
+    # With the third box gone, the push goes towards the pile's centre (down).
+    labels[labels == 3] = 0
+    down = _sheared(eigen, labels, frozenset({(1, 2)}), config)
+    np.testing.assert_allclose(down.direction_px, [0.0, 1.0], atol=1e-6)
+    # Seen apart from every neighbour: the paper's rule's push stands.
+    assert _sheared(eigen, labels, frozenset(), config) is eigen
+    assert _sheared(eigen, labels, frozenset({(2, 4)}), config) is eigen
+    with pytest.raises(ValueError, match="shear_reach_px"):
+        PolicyConfig(shear_reach_px=0)

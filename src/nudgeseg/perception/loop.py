@@ -977,10 +977,14 @@ class _Run:
         )
         self.belief.paste(belief, box)
 
+    def _tied(self, labels: NDArray[np.uint16]) -> frozenset[tuple[int, int]]:
+        """Touching segments never seen to move apart, as pairs (a, b), a < b."""
+        pairs = touching_pairs(labels, reach_px=self.cfg.masks.adjacency_px)
+        return frozenset((int(a), int(b)) for a, b in pairs if not self.evidence.is_distinct(a, b))
+
     def _independent(self, labels: NDArray[np.uint16]) -> frozenset[int]:
         """Segments seen to move apart from every segment they touch."""
-        pairs = touching_pairs(labels, reach_px=self.cfg.masks.adjacency_px)
-        tied = {k for a, b in pairs if not self.evidence.is_distinct(a, b) for k in (a, b)}
+        tied = {k for pair in self._tied(labels) for k in pair}
         return frozenset(int(k) for k in labels_present(labels) if k > 0 and k not in tied)
 
     def _unexplored(self) -> list[NDArray[np.bool_]]:
@@ -1158,6 +1162,7 @@ class _Run:
                 belief=self.belief,
                 unexplored=tuple(self._unexplored()),
                 pile_mask=self.pile,
+                tied=self._tied(self.labels) if self.cfg.policy.shear_tied else frozenset(),
             )
             d = self.policy.choose(view, self.rng)
             if d is None:

@@ -36,6 +36,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -91,6 +92,14 @@ class PolicyConfig:
     distance_m: float = 0.005  # push length of a nudge after first contact, metres
     boundary_offset_px: float = 6.0  # how far outside the segment the tool starts, pixels
     min_flow_px: int = 20  # segments with fewer valid flow vectors get no statistics
+    # Addition, off by default (the explore policy only): a segment the paper's rule
+    # picks that touches a segment it was never seen apart from is pushed along the
+    # line where the two touch, not along v_min. Pushed across that line, two objects
+    # side by side move on together as one; pushed along it, friction between them is
+    # all that carries the other along, so the two are seen apart (or, if they move on
+    # as one, are more likely one object).
+    shear_tied: bool = False
+    shear_reach_px: int = 3  # a pixel of the segment within this of the other touches it
 
     def __post_init__(self) -> None:
         if self.kind not in POLICIES:
@@ -101,6 +110,8 @@ class PolicyConfig:
             raise ValueError(f"distance_m must be positive, got {self.distance_m}")
         if self.boundary_offset_px < 0:
             raise ValueError(f"boundary_offset_px must be >= 0, got {self.boundary_offset_px}")
+        if self.shear_reach_px < 1:
+            raise ValueError(f"shear_reach_px must be >= 1, got {self.shear_reach_px}")
         if self.min_flow_px < 3:
             raise ValueError(
                 f"min_flow_px must be >= 3 for a 2x2 covariance, got {self.min_flow_px}"
@@ -375,6 +386,68 @@ def _eigen(
     return _decision(s, direction, labels, reason, config)
 
 
+def _sheared(
+    d: NudgeDecision,
+    labels: NDArray[np.uint16],
+    tied: frozenset[tuple[int, int]],
+    config: PolicyConfig,
+) -> NudgeDecision:
+    """``d`` turned along the line where its segment touches the tied neighbour it
+    shares the longest contact with (``shear_tied``); ``d`` itself if it has none.
+
+    The line is the principal axis of the segment's pixels within ``shear_reach_px`` of
+    that neighbour. Of its two senses the one whose start point (outside the segment's
+    far end, :func:`boundary_point`) lies off every other segment is taken, so the tool
+    lands on the table; if both or neither do, the one towards the pile's centre.
+    """
+    k = d.label
+    others = [b if a == k else a for a, b in tied if k in (a, b)]
+    if not others:
+        return d
+    mask = labels == k
+    ys, xs = np.nonzero(mask)
+    y0, y1 = (
+        max(int(ys.min()) - config.shear_reach_px, 0),
+        int(ys.max()) + config.shear_reach_px + 1,
+    )
+    x0, x1 = (
+        max(int(xs.min()) - config.shear_reach_px, 0),
+        int(xs.max()) + config.shear_reach_px + 1,
+    )
+    box = labels[y0:y1, x0:x1]
+    own = box == k
+    kernel = np.ones((2 * config.shear_reach_px + 1,) * 2, np.uint8)
+    best: tuple[int, NDArray[np.intp], NDArray[np.intp]] | None = None
+    for other in others:
+        near = cv2.dilate((box == other).astype(np.uint8), kernel).astype(bool) & own
+        vs, us = np.nonzero(near)
+        if len(vs) >= 5 and (best is None or len(vs) > best[0]):
+            best = (len(vs), us, vs)
+    if best is None:
+        return d
+    pts = np.stack([best[1], best[2]], axis=1).astype(np.float64)
+    pts -= pts.mean(axis=0)
+    _, vecs = np.linalg.eigh(pts.T @ pts)
+    along = vecs[:, 1]  # the contact's long axis, (du, dv)
+    centroid = np.array([xs.mean(), ys.mean()])
+    pv, pu = np.nonzero(labels > 0)
+    pile_centre = np.array([pu.mean(), pv.mean()])
+    into = _into_pile_sign(along, centroid, pile_centre)
+    h, w = labels.shape
+
+    def lands_free(direction: NDArray[np.float64]) -> bool:
+        p = boundary_point(mask, centroid, direction, offset_px=config.boundary_offset_px)
+        u, v = int(round(p[0])), int(round(p[1]))
+        return bool(labels[min(max(v, 0), h - 1), min(max(u, 0), w - 1)] == 0)
+
+    free = [lands_free(into), lands_free(-into)]
+    direction = -into if free == [False, True] else into
+    point = boundary_point(mask, centroid, direction, offset_px=config.boundary_offset_px)
+    return dataclasses.replace(
+        d, point_px=point, direction_px=direction, reason=f"{d.reason}_sheared"
+    )
+
+
 def _random(
     stats: list[ClusterStats],
     labels: NDArray[np.uint16],
@@ -431,6 +504,8 @@ class PolicyView:
     unexplored: tuple[NDArray[np.bool_], ...] = ()
     # The pile as the loop carries it (the active step's hull plus the segments).
     pile_mask: NDArray[np.bool_] | None = None
+    # The pairs (a, b), a < b, of touching segments no nudge has seen move apart.
+    tied: frozenset[tuple[int, int]] = frozenset()
 
 
 @runtime_checkable
@@ -540,6 +615,8 @@ class ExplorePolicy(_ConfiguredPolicy):
         stats = [s for s in sized if s.label not in confirmed]
         if stats:
             d = _eigen(stats, view.labels, self.config, rng)
+            if self.config.shear_tied and view.tied:
+                d = _sheared(d, view.labels, view.tied, self.config)
             return dataclasses.replace(d, distance_m=distance)
         areas = np.bincount(view.labels.ravel())
         open_ = [
