@@ -210,9 +210,7 @@ def test_bad_config_and_mask_raise() -> None:
         PolicyConfig(tau_kappa=0.5)
 
 
-def test_with_shear_tied_a_segment_touching_a_tied_neighbour_is_pushed_along_the_contact() -> (
-    None
-):
+def test_with_shear_tied_a_segment_touching_a_tied_neighbour_is_pushed_along_the_contact() -> None:
     """Two boxes side by side touching along a vertical line (x = 100), a third just
     above the left box and a large fourth further down: the left box is pushed along
     the line it shares with the right one, from the end where the tool lands on the
