@@ -79,6 +79,30 @@ def test_with_confirm_isolated_reveal_a_convex_segment_revealed_touching_none_is
         BeliefConfig(isolated_min_solidity=1.5)
 
 
+def test_with_confirm_isolated_later_a_segment_told_apart_from_its_neighbour_is_confirmed() -> None:
+    """A box revealed touching another it was not seen apart from is not confirmed by
+    its reveal; once a later nudge, which moved neither, finds it apart from all it
+    touches (the neighbour was told apart from it), ``confirm_isolated_later`` counts
+    its reveal then. The non-convex L beside it stays unconfirmed either way."""
+    labels = np.zeros((H, W), np.uint16)
+    labels[_box(20, 60, 20, 60)] = 1
+    labels[_box(20, 60, 61, 100)] = 2  # touches 1
+    labels[_box(100, 140, 100, 180)] = 3  # an L, apart from both
+    labels[_box(60, 100, 100, 130)] = 3
+
+    def confirmed(later: bool) -> frozenset[int]:
+        b = PileBelief.empty((H, W), BeliefConfig(confirm_isolated_later=later))
+        created = [_ev(k, "created", ()) for k in (1, 2, 3)]
+        b.observe(labels, created, labels, contact=True, independent=frozenset({3}))
+        assert b.confirmed() == frozenset()
+        kept = [_ev(k, "kept", (k,)) for k in (1, 2, 3)]
+        b.observe(labels, kept, labels, contact=True, independent=frozenset({1, 2, 3}))
+        return b.confirmed()
+
+    assert confirmed(False) == frozenset()
+    assert confirmed(True) == {1, 2}
+
+
 def test_a_disruptive_nudge_puts_the_segments_near_its_lost_flow_back_in_question() -> None:
     b = PileBelief.empty((H, W))
     labels = np.zeros((H, W), np.uint16)

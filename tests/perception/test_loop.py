@@ -877,32 +877,6 @@ class _MovingScripted(_Scripted):
         return dataclasses.replace(out, residual_flow=residual)
 
 
-def test_with_skip_isolated_convex_a_lone_convex_segment_gets_no_verification_push() -> None:
-    """Two segments revealed by the first nudge, apart from each other; no later push
-    shows motion, so neither is confirmed. With skip_isolated_convex the square (convex,
-    touching nothing) gets no verification push; the L of two rectangles does (solidity
-    about 0.7); off, both get theirs."""
-    a = _square(80, 110)
-    ell = np.zeros((240, 320), bool)
-    ell[60:120, 190:210] = True
-    ell[100:120, 190:250] = True
-
-    def pushed(skip: bool) -> list[int]:
-        termination = dataclasses.replace(SCRIPTED.termination, skip_isolated_convex=skip)
-        res = run_nudgeseg(
-            FakeRobot(n_blobs=2, seed=0),
-            _ZeroFlow(),
-            config=dataclasses.replace(SCRIPTED, termination=termination),
-            segmenter=_Scripted(
-                lambda n: lab(a, ell) if n == 1 else np.zeros((240, 320), np.uint16)
-            ),
-        )
-        return [s.label for s in res.steps if s.kind == "verification"]
-
-    assert pushed(False) == [1, 2]
-    assert pushed(True) == [2]
-
-
 def test_a_confirmed_segment_that_merging_made_is_verified_anyway() -> None:
     """Two squares are revealed 5 px apart, then grow to touch and move as one body:
     merging by motion joins them, and the next push moves the joined segment as one,

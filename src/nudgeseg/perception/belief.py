@@ -81,6 +81,12 @@ class BeliefConfig:
     # (docs/issue10.md, "Confirming a segment revealed on its own").
     confirm_isolated_reveal: bool = True
     isolated_min_solidity: float = 0.92
+    # Addition, off by default (with confirm_isolated_reveal): the same test after every
+    # nudge, not only at the one that revealed the segment: an unconfirmed segment that
+    # now touches no segment it was not seen apart from (a neighbour it was revealed with
+    # may have been told apart from it since) and is that convex counts its reveal as
+    # its confirmation then.
+    confirm_isolated_later: bool = False
     # Push length factor after each push that touched something and showed no motion,
     # and its cap.
     retry_distance_factor: float = 2.0
@@ -291,6 +297,12 @@ class PileBelief:
         alone = self._revealed_alone(events, labels, independent)
         self._confirm(events, self._stability(previous, labels), target, independent, alone)
         cfg = self.config
+        if cfg.confirm_isolated_reveal and cfg.confirm_isolated_later and independent:
+            for k in independent:
+                if self.confirmations.get(k, 0) == 0 and (
+                    solidity(labels == k) >= cfg.isolated_min_solidity
+                ):
+                    self.confirmations[k] = 1
         if moving.any() or not contact:
             self.retry_factor = 1.0
         else:

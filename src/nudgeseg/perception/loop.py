@@ -73,7 +73,6 @@ from nudgeseg.perception.masks import (
     merge_by_motion,
     refine_hypothesis,
     regularize,
-    solidity,
     touching_pairs,
     warp_flow,
     warp_labels,
@@ -1280,15 +1279,6 @@ class _Run:
                 merged = self.history.merged()
                 confirmed = frozenset(q for q in confirmed if q not in merged)
             pending = [q for q in pending if q not in confirmed]
-            if tc.skip_isolated_convex:
-                # As with the confirmed: one that merging made is verified all the same.
-                alone = self._independent(self.labels) - (
-                    self.history.merged() if tc.verify_merged else set()
-                )
-                bound = belief.config.isolated_min_solidity
-                pending = [
-                    q for q in pending if q not in alone or solidity(self.labels == q) < bound
-                ]
         # Per pending segment, the directions of its pushes that touched nothing, and
         # how many pushes it has had.
         missed: dict[int, list[NDArray[np.float64]]] = {}

@@ -117,12 +117,6 @@ class TerminationConfig:
     # (YCB-attached), -0.003 (GrassMoss), +0.016 (Rocks), +0.009 (ycb-more), all
     # inside +-0.022 (docs/issue10.md).
     verify_new_side_px: float | None = None
-    # Addition, off by default (with skip_confirmed): a segment that, when verification
-    # begins, touches no segment it was not seen apart from and is as convex as one
-    # object (solidity at least belief.isolated_min_solidity) gets no verification push
-    # either: belief.confirm_isolated_reveal's test, made at the end instead of at the
-    # nudge that revealed it (its neighbours may have been told apart from it since).
-    skip_isolated_convex: bool = False
 
     def __post_init__(self) -> None:
         if self.n_compare < 1:
