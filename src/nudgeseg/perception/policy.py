@@ -405,16 +405,10 @@ def _sheared(
     if not others:
         return d
     mask = labels == k
-    ys, xs = np.nonzero(mask)
-    y0, y1 = (
-        max(int(ys.min()) - config.shear_reach_px, 0),
-        int(ys.max()) + config.shear_reach_px + 1,
-    )
-    x0, x1 = (
-        max(int(xs.min()) - config.shear_reach_px, 0),
-        int(xs.max()) + config.shear_reach_px + 1,
-    )
-    box = labels[y0:y1, x0:x1]
+    around = bounding_box(mask, margin_px=config.shear_reach_px)
+    if around is None:
+        return d
+    box = labels[around]
     own = box == k
     kernel = np.ones((2 * config.shear_reach_px + 1,) * 2, np.uint8)
     best: tuple[int, NDArray[np.intp], NDArray[np.intp]] | None = None
@@ -429,8 +423,9 @@ def _sheared(
     pts -= pts.mean(axis=0)
     _, vecs = np.linalg.eigh(pts.T @ pts)
     along = vecs[:, 1]  # the contact's long axis, (du, dv)
+    ys, xs = nonzero_in_box(mask)
     centroid = np.array([xs.mean(), ys.mean()])
-    pv, pu = np.nonzero(labels > 0)
+    pv, pu = nonzero_in_box(labels > 0)
     pile_centre = np.array([pu.mean(), pv.mean()])
     into = _into_pile_sign(along, centroid, pile_centre)
     h, w = labels.shape
