@@ -299,9 +299,7 @@ class PileBelief:
         cfg = self.config
         if cfg.confirm_isolated_reveal and cfg.confirm_isolated_later and independent:
             for k in independent:
-                if self.confirmations.get(k, 0) == 0 and (
-                    solidity(labels == k) >= cfg.isolated_min_solidity
-                ):
+                if self.confirmations.get(k, 0) == 0 and self._convex(labels, k):
                     self.confirmations[k] = 1
         if moving.any() or not contact:
             self.retry_factor = 1.0
@@ -335,8 +333,13 @@ class PileBelief:
             if e.action == "created"
             and not e.parents
             and e.label in independent
-            and solidity(labels == e.label) >= cfg.isolated_min_solidity
+            and self._convex(labels, e.label)
         )
+
+    def _convex(self, labels: NDArray[np.uint16], k: int) -> bool:
+        """Whether segment ``k`` is as convex as one object: solidity at least
+        ``isolated_min_solidity``."""
+        return solidity(labels == k) >= self.config.isolated_min_solidity
 
     def _stability(
         self, previous: NDArray[np.uint16] | None, labels: NDArray[np.uint16]
