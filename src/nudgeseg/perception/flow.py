@@ -26,6 +26,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from nudgeseg.perception.checks import check_flow, check_image, check_mask
+from nudgeseg.perception.large_motion import initial_flows
 from nudgeseg.perception.morphology import Box, disk
 from nudgeseg.robot.interface import Frame
 
@@ -251,6 +252,16 @@ class DISConfig:
     # 2.82 px on rocks tuning steps) at 1.5x the time, but lowered the IoU on tuning
     # seeds 0-29 (rocks 0.737 -> 0.718, grassmoss 0.711 -> 0.686), so it stays 4.
     patch_stride: int | None = None
+    # Our addition: in :meth:`DISFlow.estimate_crop` (the nudges' steps), where the
+    # round trip fails or the image does not match over a solid area, ORB matches find
+    # the motions DIS's pyramid missed (a rock pushed 20-40 px) and DIS runs again from
+    # them (nudgeseg.perception.large_motion; needs uncertainty "forward_backward").
+    # Per nudge, on the recorded nudges of tuning seeds: Rocks 0.585 -> 0.620 IoU of
+    # each moved object's best cluster, YCB 0.542 -> 0.544. Tuning seeds 0-59, paired:
+    # IoU Rocks +0.024 +- 0.023 (-0.83 nudges), GrassMoss +0.006, YCB-attached +0.006,
+    # YCB -0.004, ycb-more -0.005, at 0.4-0.6 s more a trial on all but Rocks
+    # (docs/issue10.md). False: DIS alone, as before.
+    large_motion: bool = True
 
     def __post_init__(self) -> None:
         if self.preset not in _PRESETS:
@@ -345,6 +356,7 @@ class DISFlow(ImageFlowEstimator):
         gd = config.crop_gradient_iterations
         same = crop == config.finest_scale and gd is None
         self._crop_dis = self._dis if same else self._make(crop, gd)
+        self._crop_levels = (crop, gd)
 
     def _make(
         self, finest_scale: int | None, gradient_iterations: int | None = None
@@ -362,11 +374,16 @@ class DISFlow(ImageFlowEstimator):
         return dis
 
     def _calc(
-        self, i0: NDArray[np.uint8], i1: NDArray[np.uint8], dis: cv2.DISOpticalFlow | None = None
+        self,
+        i0: NDArray[np.uint8],
+        i1: NDArray[np.uint8],
+        dis: cv2.DISOpticalFlow | None = None,
+        initial: NDArray[np.float32] | None = None,
     ) -> NDArray[np.float32]:
         # None, not an output array: DIS takes a same-sized flow array as its initial
-        # estimate, and each call must not depend on the last. The stubs lack None.
-        flow = (dis or self._dis).calc(i0, i1, None)  # type: ignore[call-overload]
+        # estimate (and overwrites it), and each call must not depend on the last; an
+        # ``initial`` flow is that estimate. The stubs lack None.
+        flow = (dis or self._dis).calc(i0, i1, initial)  # type: ignore[call-overload, arg-type]
         return np.asarray(flow, dtype=np.float32)
 
     def estimate_crop(self, reference: Frame, moving: Frame, box: Box) -> FlowResult:
@@ -377,6 +394,7 @@ class DISFlow(ImageFlowEstimator):
             np.ascontiguousarray(reference.image[box]),
             np.ascontiguousarray(moving.image[box]),
             self._crop_dis,
+            large_motion=self.config.large_motion,
         )
 
     def estimate_images(
@@ -390,6 +408,8 @@ class DISFlow(ImageFlowEstimator):
         reference_image: NDArray[np.uint8],
         moving_image: NDArray[np.uint8],
         dis: cv2.DISOpticalFlow,
+        *,
+        large_motion: bool = False,
     ) -> FlowResult:
         ref = check_image("reference_image", reference_image)
         mov = check_image("moving_image", moving_image, ref.shape)
@@ -398,6 +418,13 @@ class DISFlow(ImageFlowEstimator):
         if mode == "forward_backward":
             backward = self._calc(mov, ref, dis)
             rho = _forward_backward_error(flow, backward)
+            init = initial_flows(ref, mov, flow, backward, rho) if large_motion else None
+            if init is not None:
+                # A DIS object that was handed an initial flow crashed on its next call
+                # with another image size (OpenCV 5.0.0): each such call gets its own.
+                flow = self._calc(ref, mov, self._make(*self._crop_levels), init[0])
+                backward = self._calc(mov, ref, self._make(*self._crop_levels), init[1])
+                rho = _forward_backward_error(flow, backward)
         elif mode == "photometric":
             warped = warp_by_flow(mov, flow)
             rho = cv2.absdiff(warped, ref).astype(np.float32)
