@@ -26,7 +26,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 from nudgeseg.perception.checks import check_flow, check_image, check_mask
-from nudgeseg.perception.large_motion import initial_flows
 from nudgeseg.perception.morphology import Box, disk
 from nudgeseg.robot.interface import Frame
 
@@ -418,7 +417,12 @@ class DISFlow(ImageFlowEstimator):
         if mode == "forward_backward":
             backward = self._calc(mov, ref, dis)
             rho = _forward_backward_error(flow, backward)
-            init = initial_flows(ref, mov, flow, backward, rho) if large_motion else None
+            init = None
+            if large_motion:
+                # Imported here: large_motion uses this module's warp_by_flow.
+                from nudgeseg.perception.large_motion import initial_flows
+
+                init = initial_flows(ref, mov, flow, backward, rho)
             if init is not None:
                 # A DIS object that was handed an initial flow crashed on its next call
                 # with another image size (OpenCV 5.0.0): each such call gets its own.

@@ -42,6 +42,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from nudgeseg.perception.flow import warp_by_flow
 from nudgeseg.perception.morphology import disk
 
 __all__ = ["LargeMotionConfig", "initial_flows"]
@@ -203,10 +204,8 @@ def _write_model(
     cv2.fillConvexPoly(region, cv2.convexHull(np.rint(inliers).astype(np.int32)), 1)
     if c.grow_px > 0:
         region = np.asarray(cv2.dilate(region, disk(c.grow_px)), np.uint8)
-    vs, us = np.nonzero(region)
-    pts = np.column_stack([us, vs]).astype(np.float64)
     candidate = fwd.copy()
-    candidate[vs, us] = (pts @ model[:, :2].T + model[:, 2] - pts).astype(np.float32)
+    candidate[region.astype(bool)] = _affine_flow(model, region)
     better = region.astype(bool) & (
         _residual(reference, moving, candidate, c) < _residual(reference, moving, fwd, c)
     )
@@ -215,10 +214,7 @@ def _write_model(
     fwd[better] = candidate[better]
     # The same pixels in the moving frame, and the inverse motion there.
     moved = cv2.warpAffine(better.view(np.uint8), model, (w, h), flags=cv2.INTER_NEAREST) > 0
-    inverse = cv2.invertAffineTransform(model)
-    vs, us = np.nonzero(moved)
-    pts = np.column_stack([us, vs]).astype(np.float64)
-    bwd[vs, us] = (pts @ inverse[:, :2].T + inverse[:, 2] - pts).astype(np.float32)
+    bwd[moved] = _affine_flow(np.asarray(cv2.invertAffineTransform(model), np.float64), moved)
     return True
 
 
@@ -230,20 +226,22 @@ def _residual(
 ) -> NDArray[np.int32]:
     """The brightness residual |I_j(x + f(x)) - I_i(x)| summed over a square window (the
     image's edge replicated), in integers: exact, whatever the buffers' alignment."""
-    h, w = reference.shape
-    xs, ys = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
-    warped = cv2.remap(
-        moving,
-        xs + flow[..., 0],
-        ys + flow[..., 1],
-        cv2.INTER_LINEAR,
-        borderMode=cv2.BORDER_REPLICATE,
-    )
+    warped = warp_by_flow(moving, flow)
     k = c.residual_window_px
     lo, hi = k // 2, k - k // 2 - 1
     r = cv2.copyMakeBorder(cv2.absdiff(warped, reference), lo, hi, lo, hi, cv2.BORDER_REPLICATE)
     s = cv2.integral(r)  # (h + k + 1, w + k + 1) int32 sums of r above and left
     return np.asarray(s[k:, k:] - s[:-k, k:] - s[k:, :-k] + s[:-k, :-k], np.int32)
+
+
+def _affine_flow(
+    model: NDArray[np.float64], mask: NDArray[np.bool_] | NDArray[np.uint8]
+) -> NDArray[np.float32]:
+    """The flow ``model @ [u, v, 1] - (u, v)`` of the (2, 3) point map at the pixels of
+    ``mask``, in ``np.nonzero`` order, (N, 2) float32."""
+    vs, us = np.nonzero(mask)
+    pts = np.column_stack([us, vs]).astype(np.float64)
+    return (pts @ model[:, :2].T + model[:, 2] - pts).astype(np.float32)
 
 
 def _square(radius: int) -> NDArray[np.uint8]:
