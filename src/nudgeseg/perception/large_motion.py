@@ -43,7 +43,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from nudgeseg.perception.flow import warp_by_flow
-from nudgeseg.perception.morphology import disk
+from nudgeseg.perception.morphology import bounding_box, disk, open_mask
 
 __all__ = ["LargeMotionConfig", "initial_flows"]
 
@@ -127,8 +127,7 @@ def initial_flows(
         lost = lost | (_residual(reference, moving, forward, c) > c.lost_residual * window).view(
             np.uint8
         )
-    if c.open_radius_px > 0:
-        lost = np.asarray(cv2.morphologyEx(lost, cv2.MORPH_OPEN, disk(c.open_radius_px)), np.uint8)
+    lost = open_mask(lost, c.open_radius_px)
     if int(np.count_nonzero(lost)) < c.min_lost_px:
         return None
     p0, p1 = _matches(reference, moving, lost, c)
@@ -170,18 +169,18 @@ def _matches(
     around = cv2.dilate(lost, _square(c.search_px))
     # ORB builds its pyramid over the whole image whatever the mask: detect in the box
     # of the searched area only.
-    vs, us = np.nonzero(around)
-    v0, v1, u0, u1 = int(vs.min()), int(vs.max()) + 1, int(us.min()), int(us.max()) + 1
+    box = bounding_box(around > 0)
+    assert box is not None  # the caller found lost pixels
     orb = cv2.ORB.create(nfeatures=c.features, fastThreshold=c.fast_threshold)
-    k0, d0 = orb.detectAndCompute(reference[v0:v1, u0:u1], near[v0:v1, u0:u1])
-    k1, d1 = orb.detectAndCompute(moving[v0:v1, u0:u1], around[v0:v1, u0:u1])
+    k0, d0 = orb.detectAndCompute(reference[box], near[box])
+    k1, d1 = orb.detectAndCompute(moving[box], around[box])
     if d0 is None or d1 is None or len(k0) < 2 or len(k1) < 2:
         return none, none
     pairs = cv2.BFMatcher(cv2.NORM_HAMMING).knnMatch(d0, d1, k=2)
     good = [p[0] for p in pairs if len(p) == 2 and p[0].distance < c.ratio * p[1].distance]
     if not good:
         return none, none
-    offset = np.array([u0, v0], np.float32)
+    offset = np.array([box[1].start, box[0].start], np.float32)
     p0 = np.array([k0[m.queryIdx].pt for m in good], np.float32) + offset
     p1 = np.array([k1[m.trainIdx].pt for m in good], np.float32) + offset
     return p0, p1
