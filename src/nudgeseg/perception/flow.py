@@ -258,8 +258,8 @@ class DISConfig:
     # Per nudge, on the recorded nudges of tuning seeds: Rocks 0.585 -> 0.620 IoU of
     # each moved object's best cluster, YCB 0.542 -> 0.544. Tuning seeds 0-59, paired:
     # IoU Rocks +0.024 +- 0.023 (-0.83 nudges), GrassMoss +0.006, YCB-attached +0.006,
-    # YCB -0.004, ycb-more -0.005, at 0.4-0.6 s more a trial on all but Rocks
-    # (docs/issue10.md). False: DIS alone, as before.
+    # YCB -0.004, ycb-more -0.005; the recovery itself costs 0.14-0.21 s a trial
+    # (docs/issue10.md, docs/benchmarks.md). False: DIS alone, as before.
     large_motion: bool = True
 
     def __post_init__(self) -> None:
