@@ -350,6 +350,49 @@ def test_the_probe_advances_until_it_touches_an_object_well_beyond_the_start() -
     assert push.pushed_m == pytest.approx(0.005, abs=1e-3)
 
 
+def test_object_top_near_is_the_height_of_what_lies_under_the_disc() -> None:
+    """Rays down from above: the top of the pile's highest object where it stands, its
+    real height (at most its highest vertex, within the ray grid's reach of it), and 0
+    over bare table."""
+    world = _world("rocks", 5)
+    poses = world.object_poses()
+    k = int(np.argmax(poses[:, 2, 3]))
+    xy = poses[k, :2, 3]
+    top = world.object_top_near(xy, 0.01)
+    highest = max(
+        float(world.data.geom_xpos[g][2] + world.model.geom_rbound[g])
+        for g in range(world.model.ngeom)
+        if world.model.geom_bodyid[g] == world._body_ids[k]
+    )
+    assert 0.01 < top <= highest  # a rock is a centimetre or more tall
+    assert world.object_top_near(xy + np.array([0.5, 0.0]), 0.01) == 0.0  # bare table
+
+
+def test_the_lift_ends_clear_of_the_objects_instead_of_at_the_approach_height() -> None:
+    """A nudge over bare table lifts 2 cm instead of the 16 cm of the approach height:
+    1.75 s less simulated time, and no object moves either way."""
+    from nudgeseg.sim.tool import EMBODIMENTS, nudge
+
+    arm = EMBODIMENTS["arm"]
+    seconds = []
+    for clearance in (arm.lift_clearance_m, arm.approach_height_m):
+        world = _world("rocks", 5)
+        before = world.object_poses()
+        push = nudge(
+            world,
+            np.array([0.5, 0.5]),
+            np.array([1.0, 0.0]),
+            0.005,
+            config=dataclasses.replace(arm, lift_clearance_m=clearance, max_approach_m=0.02),
+            rng=np.random.default_rng(0),
+        )
+        assert not push.contact
+        np.testing.assert_allclose(world.object_poses(), before, atol=1e-6)
+        seconds.append(push.sim_seconds)
+    short, full = seconds
+    assert full - short == pytest.approx((0.16 - 0.02) / (2 * arm.speed_m_s), abs=0.01)
+
+
 def test_a_fork_continues_exactly_as_its_parent_would_and_leaves_it_alone() -> None:
     from nudgeseg.sim.tool import EMBODIMENTS, nudge
 

@@ -5,7 +5,7 @@ physics step a PID law (derivative on the measured velocity, so a moving set-poi
 not kick) turns the tip's position error into motor forces, clipped to the force limit.
 A nudge is: transit in free space to above the start point (the tool is placed there:
 no collision is possible up there), descend to the push height, push along the
-direction at the set speed, lift, and leave the view.
+direction at the set speed, lift until clear of what lies near, and leave the view.
 
 Two embodiments share the controller: ``arm`` (stiff and precise) and ``quadrotor``
 (soft, weaker, with a hovering disturbance on the set-point). The quadrotor's camera
@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from nudgeseg.sim.world import TabletopWorld
+from nudgeseg.sim.world import TOOL_RADIUS_M, TabletopWorld
 
 
 @dataclass(frozen=True)
@@ -34,6 +34,11 @@ class ToolConfig:
     push_height_m: float = 0.012  # tip height above the table during the push, m
     approach_height_m: float = 0.16  # height of free-space transit above the table, m
     settle_s: float = 0.2  # time to hold at the end of each segment, s
+    # The lift after the push ends this far above the highest object surface near the
+    # probe (or above the push height), m; from there it leaves the view. Lifting all
+    # the way to the approach height took a third of a YCB trial's physics steps
+    # (docs/benchmarks.md, "A lift that ends clear of the objects").
+    lift_clearance_m: float = 0.02
     hover_amplitude_m: float = 0.0  # set-point disturbance amplitude (hovering), m
     hover_frequency_hz: float = 1.3  # its dominant frequency, Hz
     max_descents: int = 6  # tries to find free table space before the push start
@@ -52,7 +57,7 @@ class ToolConfig:
 
     def validate(self) -> None:
         """Raise ValueError naming the first bad value."""
-        for name in ("kp", "kd", "force_limit_n", "speed_m_s", "push_height_m"):
+        for name in ("kp", "kd", "force_limit_n", "speed_m_s", "push_height_m", "lift_clearance_m"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"tool {name} must be positive, got {getattr(self, name)}")
         if self.ki < 0:
@@ -238,7 +243,12 @@ def nudge(
         start = start - cfg.backoff_m * d
     rms, touched, pushed = servo.push(start, d, distance_m)
     end = world.tool_tip()
-    lift = end + np.array([0.0, 0.0, cfg.approach_height_m])
-    servo.track(_line(end, lift, 2 * cfg.speed_m_s, dt))
+    # Straight up as before, but only until clear of what lies near: above that nothing
+    # can be touched, and the tool leaves the view at once.
+    top = world.object_top_near(end[:2], TOOL_RADIUS_M + cfg.backoff_m)
+    lift_z = min(
+        max(float(end[2]), top) + cfg.lift_clearance_m, float(end[2]) + cfg.approach_height_m
+    )
+    servo.track(_line(end, np.array([end[0], end[1], lift_z]), 2 * cfg.speed_m_s, dt))
     world.park_tool()
     return PushResult(start, end, touched, rms, float(world.time - t0), pushed)

@@ -403,6 +403,7 @@ class TabletopWorld:
         self._tool_v = _as_slice(np.array([m.jnt_dofadr[m.joint(f"tool_{a}").id] for a in "xyz"]))
         self._tool_u = _as_slice(np.array([m.actuator(f"tool_motor_{a}").id for a in "xyz"]))
         self._tool_geom = m.geom("tool_probe").id
+        self._tool_body = int(m.geom_bodyid[self._tool_geom])
         self._cam_id = m.camera("view").id
         self._rig = int(m.body_mocapid[m.body("camera_rig").id])
         # geom id -> instance label (0 for table, tool, anything else)
@@ -561,6 +562,34 @@ class TabletopWorld:
         self.data.qpos[a : a + 3] = pos
         self.data.qpos[a + 3 : a + 7] = quat
         self.data.qvel[d : d + 6] = 0.0
+
+    def object_top_near(self, xy: NDArray[np.float64], radius: float) -> float:
+        """Height above the table of the highest object surface under a vertical disc of
+        ``radius`` at the table point ``xy``, metres (0 where no object is under it).
+
+        Rays cast straight down from 1 m at the centre and at eight points of the rim;
+        the tool and the table are not hit.
+        """
+        x, y = (float(v) for v in np.asarray(xy, dtype=np.float64)[:2])
+        down = np.array([0.0, 0.0, -1.0])
+        hit = np.zeros(1, dtype=np.int32)
+        top = 0.0
+        angles = np.linspace(0.0, 2 * np.pi, 8, endpoint=False)
+        rim = radius * np.stack([np.cos(angles), np.sin(angles)], axis=1)
+        for dx, dy in np.vstack([np.zeros((1, 2)), rim]).tolist():
+            dist = mujoco.mj_ray(
+                self.model,
+                self.data,
+                np.array([x + dx, y + dy, 1.0]),
+                down,
+                None,
+                False,  # static geoms (the table) are not hit
+                self._tool_body,
+                hit,
+            )
+            if dist >= 0:
+                top = max(top, 1.0 - dist)
+        return top
 
     def _pile_top(self, xy: NDArray[np.float64], radius: float) -> float:
         """Highest object point near ``xy`` (within ``radius`` plus the object's own)."""
