@@ -351,9 +351,8 @@ def test_the_probe_advances_until_it_touches_an_object_well_beyond_the_start() -
 
 
 def test_object_top_near_is_the_height_of_what_lies_under_the_disc() -> None:
-    """Rays down from above: the top of the pile's highest object where it stands, its
-    real height (at most its highest vertex, within the ray grid's reach of it), and 0
-    over bare table."""
+    """Rays down from above: over the pile's highest object a height above a centimetre
+    and no higher than the top of its geoms' bounding spheres; 0 over bare table."""
     world = _world("rocks", 5)
     poses = world.object_poses()
     k = int(np.argmax(poses[:, 2, 3]))
