@@ -23,7 +23,9 @@ from nudgeseg.perception.flow import (
     FlowEstimator,
     FlowResult,
     OracleFlow,
+    changed_box,
     estimate_crop,
+    estimate_where_changed,
     flow_magnitude,
     forward_backward_error,
     make_flow_estimator,
@@ -222,6 +224,8 @@ def test_dis_config_rejects_bad_values() -> None:
         DISConfig(crop_finest_scale=-1)
     with pytest.raises(ValueError, match="crop_gradient_iterations must be >= 1 or None, got 0"):
         DISConfig(crop_gradient_iterations=0)
+    with pytest.raises(ValueError, match="window_coarse_scale must be >= 0, got -1"):
+        DISConfig(window_coarse_scale=-1)
 
 
 def test_dis_rejects_bad_images() -> None:
@@ -338,3 +342,107 @@ def test_the_forward_backward_error_does_not_depend_on_where_the_flows_lie() -> 
         got = forward_backward_error(at_offset(fw, offset), at_offset(bw, offset))
         np.testing.assert_array_equal(got, ref)
     np.testing.assert_allclose(flow_magnitude(fw), np.hypot(fw[..., 0], fw[..., 1]), rtol=1e-6)
+
+
+def test_the_changed_box_holds_what_moved_and_not_the_sensor_noise() -> None:
+    """The box of the pixels where two frames differ spans the moved disc where it was
+    and where it went, grown by the margin; sensor noise alone changes nothing."""
+    a, b, disc = moving_disc(shift=(5, 2), radius=25)
+    rows, cols = changed_box(a, b, margin_px=10)  # type: ignore[misc]
+    vs, us = np.nonzero(disc)
+    # The disc at its start and 5 px right, 2 px down; the blur spreads the change by a
+    # pixel or two either way.
+    assert vs.min() - 13 <= rows.start <= vs.min() - 8
+    assert vs.max() + 2 + 9 <= rows.stop <= vs.max() + 2 + 14
+    assert us.min() - 13 <= cols.start <= us.min() - 8
+    assert us.max() + 5 + 9 <= cols.stop <= us.max() + 5 + 14
+    noisy = np.clip(a + np.random.default_rng(1).normal(0, 1.5, a.shape), 0, 255).astype(np.uint8)
+    assert changed_box(a, noisy, margin_px=10) is None
+    assert changed_box(a, a.copy(), margin_px=10) is None
+    assert changed_box(a, b, margin_px=1000) == (slice(0, H), slice(0, W))
+
+
+def test_the_flow_is_solved_only_where_the_frames_changed() -> None:
+    """Inside the changed window the flow is the estimator's own on that window (the
+    disc's motion); outside it, where the images are the same, flow and rho are zero.
+    The whole crop is solved where most of it changed, or with the margin None."""
+    a, b, disc = moving_disc(shift=(5, 2), radius=25)
+    fa, fb = frame(a, 0), frame(b, 1)
+    dis = DISFlow()
+    box = (slice(20, 220), slice(30, 300))
+    fr, window = estimate_where_changed(dis, fa, fb, box, margin_px=32)
+    assert window is not None and fr.flow.shape == (200, 270, 2)
+    rows, cols = window
+    assert (rows.stop - rows.start) * (cols.stop - cols.start) < 0.4 * 200 * 270
+    outside = np.ones((200, 270), bool)
+    outside[window] = False
+    assert not fr.flow[outside].any() and not fr.uncertainty[outside].any()
+    own = dis.estimate_window(fa, fb, box, window)
+    np.testing.assert_allclose(fr.flow[window], own.flow, atol=1e-4)
+    np.testing.assert_allclose(fr.uncertainty[window], own.uncertainty, atol=1e-3)
+    # An estimator without estimate_window is handed the window as its crop.
+    whole = (slice(20 + rows.start, 20 + rows.stop), slice(30 + cols.start, 30 + cols.stop))
+
+    class CropOnly:
+        name = "crop-only"
+
+        def estimate(self, reference: Frame, moving: Frame) -> FlowResult:
+            return dis.estimate(reference, moving)
+
+        def estimate_crop(self, reference: Frame, moving: Frame, box: tuple) -> FlowResult:
+            return dis.estimate_crop(reference, moving, box)
+
+    plain, same = estimate_where_changed(CropOnly(), fa, fb, box, margin_px=32)
+    assert same == window
+    np.testing.assert_allclose(
+        plain.flow[window], estimate_crop(dis, fa, fb, whole).flow, atol=1e-4
+    )
+    inner = disc[box] & (cv2.erode(disc[box].astype(np.uint8), np.ones((9, 9))) > 0)
+    np.testing.assert_allclose(np.median(fr.flow[inner], axis=0), (5, 2), atol=0.3)
+    # Off: the crop as estimate_crop solves it.
+    off, none = estimate_where_changed(dis, fa, fb, box, margin_px=None)
+    assert none is None
+    np.testing.assert_allclose(off.flow, estimate_crop(dis, fa, fb, box).flow, atol=1e-4)
+    # The whole view moved (a camera that drifted): the whole crop is solved.
+    moved = translated(a, 2.0, 1.0)
+    drift, none = estimate_where_changed(dis, fa, frame(moved, 1), box, margin_px=32)
+    assert none is None
+    np.testing.assert_allclose(
+        drift.flow, estimate_crop(dis, fa, frame(moved, 1), box).flow, atol=1e-4
+    )
+    np.testing.assert_allclose(np.median(drift.flow.reshape(-1, 2), axis=0), (2, 1), atol=0.2)
+    # Nothing changed: zero flow, no window, no call to the estimator.
+    still, none = estimate_where_changed(
+        FailingEstimator(), fa, frame(a.copy(), 1), box, margin_px=32
+    )
+    assert none is None and not still.flow.any() and not still.uncertainty.any()
+
+
+class FailingEstimator:
+    """A flow estimator that must not be called."""
+
+    name = "failing"
+
+    def estimate(self, reference: Frame, moving: Frame) -> FlowResult:
+        raise AssertionError("the estimator was called")
+
+
+def test_dis_on_a_window_starts_from_the_whole_crop_and_keeps_a_motion_the_window_loses() -> None:
+    """A disc moved 16 px right and 4 down: DIS on the crop finds it, DIS on the window
+    of the change alone (a shallower pyramid, less context) does not; started from a
+    coarse pass over the crop, the window's DIS finds it as the crop's does."""
+    a, b, disc = moving_disc(shift=(16, 4), radius=30)
+    fa, fb = frame(a, 0), frame(b, 1)
+    dis = DISFlow(DISConfig(large_motion=False))
+    box = (slice(0, H), slice(0, W))
+    _, window = estimate_where_changed(dis, fa, fb, box, margin_px=32)
+    assert window is not None
+    inner = disc & (cv2.erode(disc.astype(np.uint8), np.ones((9, 9))) > 0)
+    crop = estimate_crop(dis, fa, fb, box).flow
+    np.testing.assert_allclose(np.median(crop[inner], axis=0), (16, 4), atol=0.3)
+    alone = np.zeros_like(crop)
+    alone[window] = estimate_crop(dis, fa, fb, window).flow
+    assert np.linalg.norm(np.median(alone[inner], axis=0) - (16, 4)) > 5.0
+    started = np.zeros_like(crop)
+    started[window] = dis.estimate_window(fa, fb, box, window).flow
+    np.testing.assert_allclose(np.median(started[inner], axis=0), (16, 4), atol=0.3)

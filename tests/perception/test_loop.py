@@ -354,6 +354,8 @@ def test_bad_config_names_the_field() -> None:
         NudgeSegConfig(camera_translation_m=(0.0, 0.0, 0.0))
     with pytest.raises(ValueError, match="roi_margin_px"):
         NudgeSegConfig(roi_margin_px=-1)
+    with pytest.raises(ValueError, match="change_margin_px must be >= 0, got -2"):
+        NudgeSegConfig(change_margin_px=-2)
     with pytest.raises(ValueError, match="min_nudged_area_px.*0"):
         NudgeSegConfig(min_nudged_area_px=0)
 
@@ -845,6 +847,31 @@ def test_push_height_leaves_a_robot_without_the_keyword_pushing_from_the_table()
     ref = run_nudgeseg(FakeRobot(n_blobs=3, seed=0), _flow(), config=FAKE_CONFIG, seed=0)
     assert all(s.support_m == 0.0 for s in res.steps)
     assert np.array_equal(res.labels, ref.labels) and res.n_nudges == ref.n_nudges
+
+
+def test_with_the_change_window_a_step_solves_the_flow_where_the_frames_changed() -> None:
+    """change_margin_px: the segmenter is told the window where the frames differ, the
+    flow is zero outside it, and the run still segments the blobs."""
+    seen: list[tuple[tuple[int, int], object, np.ndarray]] = []
+
+    class Recording(DBSCANSegmenter):
+        def segment(self, before, after, flow, *, valid=None, roi=None) -> MotionSegmentation:  # type: ignore[no-untyped-def]
+            seen.append((before.shape, roi, flow))
+            return super().segment(before, after, flow, valid=valid, roi=roi)
+
+    config = dataclasses.replace(FAKE_CONFIG, change_margin_px=16)
+    segmenter = Recording(config.cluster, min_area_px=config.min_object_area_px)
+    res = run_nudgeseg(FakeRobot(n_blobs=3, seed=0), _flow(), config=config, segmenter=segmenter)
+    windows = [(shape, roi, flow) for shape, roi, flow in seen if roi is not None]
+    assert len(windows) >= len(seen) // 2 >= 1
+    for shape, roi, flow in windows:
+        rows, cols = roi  # type: ignore[misc]
+        assert (rows.stop - rows.start) * (cols.stop - cols.start) < 0.7 * shape[0] * shape[1]
+        outside = np.ones(shape, bool)
+        outside[roi] = False  # type: ignore[index]
+        assert not flow[outside].any()
+        assert flow[roi].any()  # type: ignore[index]
+    assert len(np.unique(res.labels[res.labels > 0])) >= 2
 
 
 def test_the_motion_hook_gets_every_nudges_segmenter_inputs_and_they_replay_exactly() -> None:

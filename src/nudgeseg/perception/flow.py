@@ -26,7 +26,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from nudgeseg.perception.checks import check_flow, check_image, check_mask
-from nudgeseg.perception.morphology import Box, disk
+from nudgeseg.perception.morphology import Box, bounding_box, disk
 from nudgeseg.robot.interface import Frame
 
 __all__ = [
@@ -40,6 +40,8 @@ __all__ = [
     "FLOW_BACKENDS",
     "make_flow_estimator",
     "estimate_crop",
+    "changed_box",
+    "estimate_where_changed",
     "rho_scale",
     "warp_by_flow",
     "forward_backward_error",
@@ -109,6 +111,90 @@ def estimate_crop(
         return crop(reference, moving, box)  # type: ignore[no-any-return]
     full = estimator.estimate(reference, moving)
     return FlowResult(flow=full.flow[box], uncertainty=full.uncertainty[box])
+
+
+# Where two frames differ (:func:`changed_box`): a pixel changed when the two images,
+# each smoothed by a Gaussian of CHANGE_BLUR_SIGMA_PX, differ there by more than
+# CHANGE_THRESHOLD grey levels. The smoothing takes the sensor noise down to a fraction
+# of a grey level (the simulator's 1 grey level to about 0.3 in the difference), so 6 is
+# far above noise and far below the contrast of any edge that moves; a 3 x 3 opening
+# drops what single pixels still pass.
+CHANGE_THRESHOLD = 6.0
+CHANGE_BLUR_SIGMA_PX = 1.5
+# Above this share of the crop changed, the whole crop is solved as before (a camera
+# that drifted, a change of light): a smaller window would save little.
+CHANGE_MAX_FRACTION = 0.7
+
+
+def changed_box(
+    reference: NDArray[np.uint8], moving: NDArray[np.uint8], *, margin_px: int
+) -> Box | None:
+    """The box of the pixels where ``reference`` and ``moving`` differ, grown by
+    ``margin_px`` and clipped to the images; None where nothing changed.
+
+    A nudge moves a few objects and leaves the rest of the scene still; with a camera
+    that holds still between the frames, the flow outside this box is zero (up to the
+    flow's own noise). Not in the paper (issue 12's "work where the pile is").
+    """
+    ref = check_image("reference", reference)
+    mov = check_image("moving", moving, ref.shape)
+    a = cv2.GaussianBlur(ref.astype(np.float32), (0, 0), CHANGE_BLUR_SIGMA_PX)
+    b = cv2.GaussianBlur(mov.astype(np.float32), (0, 0), CHANGE_BLUR_SIGMA_PX)
+    changed = (cv2.absdiff(a, b) > CHANGE_THRESHOLD).view(np.uint8)
+    opened = cv2.morphologyEx(changed, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
+    return bounding_box(opened > 0, margin_px=margin_px)
+
+
+def estimate_where_changed(
+    estimator: FlowEstimator,
+    reference: Frame,
+    moving: Frame,
+    box: Box | None,
+    *,
+    margin_px: int | None,
+) -> tuple[FlowResult, Box | None]:
+    """:func:`estimate_crop` on the part of the crop ``box`` where the frames changed.
+
+    The flow and rho of the crop, computed only inside :func:`changed_box` of the crop
+    (grown by ``margin_px``, which covers what changed by less than the threshold): zero
+    flow and zero rho elsewhere, where the images are the same. An estimator with an
+    ``estimate_window(reference, moving, box, window)`` method (DIS) solves the window
+    with the help of the whole crop; any other is handed the window as its crop. Also
+    returns that window within the crop; None where there is no window: the whole crop
+    was solved (``margin_px`` None, or more than ``CHANGE_MAX_FRACTION`` of the crop
+    changed) or nothing changed (zero flow everywhere).
+    """
+    h, w = reference.image.shape[:2]
+    crop: Box = box if box is not None else (slice(0, h), slice(0, w))
+    if margin_px is None:
+        return estimate_crop(estimator, reference, moving, box), None
+    ch, cw = reference.image[crop].shape[:2]
+    window = changed_box(reference.image[crop], moving.image[crop], margin_px=margin_px)
+    flow = np.zeros((ch, cw, 2), np.float32)
+    rho = np.zeros((ch, cw), np.float32)
+    if window is None:
+        return FlowResult(flow=flow, uncertainty=rho), None
+    # The window starts on a multiple of 8 pixels of the crop, so that the lattices the
+    # segmenter subsamples (strides 4 and 2) fall on the same pixels as on the crop.
+    rows = slice(window[0].start - window[0].start % 8, window[0].stop)
+    cols = slice(window[1].start - window[1].start % 8, window[1].stop)
+    window = (rows, cols)
+    area = (rows.stop - rows.start) * (cols.stop - cols.start)
+    if area > CHANGE_MAX_FRACTION * ch * cw:
+        return estimate_crop(estimator, reference, moving, box), None
+    r0, c0 = crop[0].start or 0, crop[1].start or 0
+    whole = (
+        slice(r0 + rows.start, r0 + rows.stop),
+        slice(c0 + cols.start, c0 + cols.stop),
+    )
+    in_window = getattr(estimator, "estimate_window", None)
+    if in_window is not None:
+        part = in_window(reference, moving, crop, window)
+    else:
+        part = estimate_crop(estimator, reference, moving, whole)
+    flow[window] = part.flow
+    rho[window] = part.uncertainty
+    return FlowResult(flow=flow, uncertainty=rho), window
 
 
 @functools.lru_cache(maxsize=4)
@@ -261,6 +347,10 @@ class DISConfig:
     # YCB -0.004, ycb-more -0.005; the recovery itself costs 0.14-0.21 s a trial
     # (docs/issue10.md, docs/benchmarks.md). False: DIS alone, as before.
     large_motion: bool = True
+    # The finest level of the pass over the whole crop that starts DIS on the window of
+    # a crop where the frames changed (:meth:`DISFlow.estimate_window`, the loop's
+    # ``change_margin_px``); level 3 was 6 % worse on Rocks' moving pixels than 2.
+    window_coarse_scale: int = 2
 
     def __post_init__(self) -> None:
         if self.preset not in _PRESETS:
@@ -272,6 +362,8 @@ class DISConfig:
             )
         if not (np.isfinite(self.rho_blur_sigma) and self.rho_blur_sigma >= 0):
             raise ValueError(f"rho_blur_sigma must be >= 0, got {self.rho_blur_sigma}")
+        if self.window_coarse_scale < 0:
+            raise ValueError(f"window_coarse_scale must be >= 0, got {self.window_coarse_scale}")
         for name in ("finest_scale", "crop_finest_scale"):
             value = getattr(self, name)
             if value is not None and value < 0:
@@ -356,6 +448,7 @@ class DISFlow(ImageFlowEstimator):
         same = crop == config.finest_scale and gd is None
         self._crop_dis = self._dis if same else self._make(crop, gd)
         self._crop_levels = (crop, gd)
+        self._coarse = self._make(config.window_coarse_scale)
 
     def _make(
         self, finest_scale: int | None, gradient_iterations: int | None = None
@@ -396,6 +489,33 @@ class DISFlow(ImageFlowEstimator):
             large_motion=self.config.large_motion,
         )
 
+    def estimate_window(self, reference: Frame, moving: Frame, box: Box, window: Box) -> FlowResult:
+        """Flow and rho of ``window`` (slices of the crop ``box``), as
+        :meth:`estimate_crop` would give them there, at a fraction of the cost.
+
+        DIS on the window alone has a shallower pyramid and less context than on the
+        crop, and loses motions of 15 px and more (YCB and Rocks tuning nudges: the mean
+        end-point error on moving pixels 15-35 % above the crop's). So a pass over the
+        whole crop at level ``window_coarse_scale`` (a sixteenth of the pixels at level 2)
+        starts the window's forward and backward calls, and the window is then solved at
+        ``crop_finest_scale`` as the crop would be: the error on moving pixels is then
+        that of the whole crop (2.00 against 2.02 px on YCB, 2.29 against 2.27 px on Rocks,
+        tuning seeds 10-29, without the large-motion recovery).
+        """
+        a = np.ascontiguousarray(reference.image[box])
+        b = np.ascontiguousarray(moving.image[box])
+        forward = self._calc(a, b, self._coarse)
+        backward = None
+        if self.config.uncertainty == "forward_backward":
+            backward = np.ascontiguousarray(self._calc(b, a, self._coarse)[window])
+        return self._estimate(
+            np.ascontiguousarray(a[window]),
+            np.ascontiguousarray(b[window]),
+            self._crop_dis,
+            large_motion=self.config.large_motion,
+            initial=(np.ascontiguousarray(forward[window]), backward),
+        )
+
     def estimate_images(
         self, reference_image: NDArray[np.uint8], moving_image: NDArray[np.uint8]
     ) -> FlowResult:
@@ -409,13 +529,21 @@ class DISFlow(ImageFlowEstimator):
         dis: cv2.DISOpticalFlow,
         *,
         large_motion: bool = False,
+        initial: tuple[NDArray[np.float32], NDArray[np.float32] | None] | None = None,
     ) -> FlowResult:
         ref = check_image("reference_image", reference_image)
         mov = check_image("moving_image", moving_image, ref.shape)
-        flow = self._calc(ref, mov, dis)
+        # A DIS object that was handed an initial flow crashed on its next call with
+        # another image size (OpenCV 5.0.0): each such call gets its own.
+        start = (None, None) if initial is None else initial
+        flow = self._calc(
+            ref, mov, dis if start[0] is None else self._make(*self._crop_levels), start[0]
+        )
         mode = self.config.uncertainty
         if mode == "forward_backward":
-            backward = self._calc(mov, ref, dis)
+            backward = self._calc(
+                mov, ref, dis if start[1] is None else self._make(*self._crop_levels), start[1]
+            )
             rho = _forward_backward_error(flow, backward)
             init = None
             if large_motion:
@@ -424,8 +552,7 @@ class DISFlow(ImageFlowEstimator):
 
                 init = initial_flows(ref, mov, flow, backward, rho)
             if init is not None:
-                # A DIS object that was handed an initial flow crashed on its next call
-                # with another image size (OpenCV 5.0.0): each such call gets its own.
+                # Fresh DIS objects, as above.
                 flow = self._calc(ref, mov, self._make(*self._crop_levels), init[0])
                 backward = self._calc(mov, ref, self._make(*self._crop_levels), init[1])
                 rho = _forward_backward_error(flow, backward)

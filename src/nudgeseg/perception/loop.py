@@ -59,7 +59,12 @@ from nudgeseg.perception.belief import BeliefConfig, PileBelief
 from nudgeseg.perception.checks import MIN_OBJECT_AREA_PX
 from nudgeseg.perception.cluster import ClusterConfig, MotionSegmentation
 from nudgeseg.perception.complete import CompletionConfig, complete_untextured
-from nudgeseg.perception.flow import FlowEstimator, FlowResult, estimate_crop, rho_scale
+from nudgeseg.perception.flow import (
+    FlowEstimator,
+    FlowResult,
+    estimate_where_changed,
+    rho_scale,
+)
 from nudgeseg.perception.masks import (
     ForwardMap,
     MaskConfig,
@@ -206,6 +211,19 @@ class NudgeSegConfig:
     # seeds 0-29 the mean IoU with 64 px was within 0.015 of the whole-frame flow on
     # rocks, grassmoss and ycb, with 32 px 0.012-0.024 below it.
     roi_margin_px: int | None = 64
+    # Not in the paper, off by default (None; issue 12): within that crop, the flow and
+    # rho are solved only on the window where the two frames differ
+    # (flow.estimate_where_changed), grown by this margin, pixels, and are zero where the
+    # images are the same; the segmenter is told the window (its ``roi``). A nudge moves
+    # one to three objects: at 32 px the window is 0.3-0.5 of the crop, and DIS started
+    # from a coarse pass over the whole crop (DISConfig.window_coarse_scale) keeps the
+    # crop's end-point error on the moving pixels (YCB 1.71 against 1.70 px, Rocks 1.85
+    # against 1.83, YCB-attached 1.64 against 1.66; tuning seeds) at about 0.6 of the
+    # flow's time. Tuning seeds 0-59, paired against off: IoU +0.006 (Rocks), +0.014
+    # (GrassMoss), +0.006 (YCB), but YCB-attached -0.034 +- 0.034 (seeds 60-99: -0.022 +-
+    # 0.029), for a cause not found, so it stays off (docs/benchmarks.md). Above 0.7 of
+    # the crop changed (a camera that drifts between frames) the whole crop is solved.
+    change_margin_px: int | None = None
     # Margin around the segments and clusters within which a nudge's object motion is
     # carried to the next frame, pixels. The segments of the next frame are these
     # warped by the same flow, so their pixels receive vectors from here; the margin
@@ -277,7 +295,7 @@ class NudgeSegConfig:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
         if self.min_object_area_px < 1:
             raise ValueError(f"min_object_area_px must be >= 1, got {self.min_object_area_px}")
-        for name in ("roi_margin_px", "propagation_margin_px"):
+        for name in ("roi_margin_px", "change_margin_px", "propagation_margin_px"):
             value = getattr(self, name)
             if value is not None and value < 0:
                 raise ValueError(f"{name} must be >= 0, got {value}")
@@ -775,7 +793,9 @@ class _Run:
         t1 = time.perf_counter()
         box = self._box()
         crop: Box = box if box is not None else (slice(None), slice(None))
-        fr = estimate_crop(self.flow, before, after, box)
+        fr, window = estimate_where_changed(
+            self.flow, before, after, box, margin_px=cfg.change_margin_px
+        )
         t2 = time.perf_counter()
         bound = cfg.max_flow_uncertainty
         valid = None if bound is None else fr.uncertainty <= bound * rho_scale(self.flow)
@@ -784,6 +804,7 @@ class _Run:
             np.ascontiguousarray(after.image[crop]),
             fr.flow,
             valid=valid,
+            roi=window,
         )
         t3 = time.perf_counter()
         if self.hooks.on_motion is not None:
