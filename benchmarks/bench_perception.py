@@ -9,7 +9,7 @@ peak resident memory of the process. Goals: perception step <= 25 ms (issue 12),
 <= 20 s (issue 3).
 
     python benchmarks/bench_perception.py [--seeds 0-2] [--objects rocks] [--robot arm]
-        [--ycb-dir ../shared/data/ycb]
+        [--ycb-dir ../shared/data/ycb] [--set '{"change_margin_px": 32}']
 """
 
 from __future__ import annotations
@@ -25,12 +25,14 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import argparse  # noqa: E402
 import dataclasses  # noqa: E402
+import json  # noqa: E402
 import platform  # noqa: E402
 import resource  # noqa: E402
 import statistics  # noqa: E402
 import time  # noqa: E402
 
 import cv2  # noqa: E402
+from _tuning import config_with  # noqa: E402
 
 from nudgeseg.eval.trial import TrialSpec, run_trial  # noqa: E402
 from nudgeseg.perception.flow import DISConfig, DISFlow  # noqa: E402
@@ -53,6 +55,7 @@ def main() -> None:
     ap.add_argument("--robot", default="arm")
     ap.add_argument("--seeds", default="0-2", help="tuning seeds, e.g. 0-2")
     ap.add_argument("--ycb-dir", default=os.environ.get("NUDGESEG_YCB_DIR"))
+    ap.add_argument("--set", default="{}", help="JSON config overrides, as tune_nudgeseg.py")
     args = ap.parse_args()
     cv2.setNumThreads(1)
     a, b = (int(x) for x in args.seeds.split("-"))
@@ -65,7 +68,13 @@ def main() -> None:
     totals, robot, trials, pairs = [], [], [], []
     for seed in range(a, b + 1):
         t = time.perf_counter()
-        spec = TrialSpec(objects=args.objects, seed=seed, robot=args.robot, ycb_dir=args.ycb_dir)
+        spec = TrialSpec(
+            objects=args.objects,
+            seed=seed,
+            robot=args.robot,
+            ycb_dir=args.ycb_dir,
+            method=config_with(json.loads(args.set)),
+        )
         out = run_trial(spec)
         trials.append(time.perf_counter() - t)
         frames = out.result.frames
@@ -83,7 +92,8 @@ def main() -> None:
     med_total = statistics.median(totals)
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, perception on 1 thread")
     print(
-        f"{args.objects}, robot {args.robot}, seeds {args.seeds}, 800x600, DIS; {len(totals)} steps"
+        f"{args.objects}, robot {args.robot}, seeds {args.seeds}, 800x600, DIS, "
+        f"overrides {args.set}; {len(totals)} steps"
     )
     for name, v in stages.items():
         m = statistics.median(v)
