@@ -14,7 +14,8 @@
    forward-backward rho; absolute (px) and relative (curves divided by the full EPE);
 3. inference time per 800x600 pair and per 330x250 crop (the size of the loop's crop
    around a pile) on one thread, and each method's ratio to ``dis-ultrafast`` (the
-   method's default DIS: flow and forward-backward rho).
+   method's default DIS: flow and forward-backward rho) and to ``dis-level0`` (the DIS
+   the loop runs on the nudges' crops, solved to full resolution).
 
 Run with one thread on a shared machine:
 
@@ -169,6 +170,10 @@ def main() -> None:
     methods: dict[str, PWCFlow | DISFlow | LearnedFlow] = {"learned": learned, "pwc": pwc}
     for preset in ("ultrafast", "fast", "medium"):
         methods[f"dis-{preset}"] = DISFlow(DISConfig(preset=preset))
+    # The DIS the loop runs on the nudges' crops: ultrafast solved to level 0
+    # (DISConfig.crop_finest_scale), here on the whole pair (without the large-motion
+    # recovery, which only the crop path runs).
+    methods["dis-level0"] = DISFlow(DISConfig(finest_scale=0))
     print(
         f"machine: {platform.machine()}, {os.cpu_count()} cores, {args.threads} thread(s); "
         f"torch {torch.__version__}, OpenCV {cv2.__version__}"
@@ -264,7 +269,10 @@ def main() -> None:
                 ts.append(time.perf_counter() - t)
             times[m] = statistics.median(ts)
         for m, t in times.items():
-            print(f"- {m}: {t * 1000:.1f} ms ({t / times['dis-ultrafast']:.2f}x dis-ultrafast)")
+            print(
+                f"- {m}: {t * 1000:.1f} ms ({t / times['dis-ultrafast']:.2f}x dis-ultrafast, "
+                f"{t / times['dis-level0']:.2f}x dis-level0)"
+            )
 
 
 if __name__ == "__main__":

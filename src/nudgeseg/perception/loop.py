@@ -218,11 +218,13 @@ class NudgeSegConfig:
     # one to three objects: at 32 px the window is 0.3-0.5 of the crop, and DIS started
     # from a coarse pass over the whole crop (DISConfig.window_coarse_scale) keeps the
     # crop's end-point error on the moving pixels (YCB 1.71 against 1.70 px, Rocks 1.85
-    # against 1.83, YCB-attached 1.64 against 1.66; tuning seeds) at about 0.6 of the
-    # flow's time. Tuning seeds 0-59, paired against off: IoU +0.006 (Rocks), +0.014
-    # (GrassMoss), +0.006 (YCB), but YCB-attached -0.034 +- 0.034 (seeds 60-99: -0.022 +-
-    # 0.029), for a cause not found, so it stays off (docs/benchmarks.md). Above 0.7 of
-    # the crop changed (a camera that drifts between frames) the whole crop is solved.
+    # against 1.83, YCB-attached 1.64 against 1.66; tuning seeds) at 0.3 (YCB) to 0.7
+    # (Rocks) of the flow's time. Tuning seeds 0-59, paired against off: IoU +0.006
+    # (Rocks), +0.014 (GrassMoss), +0.006 (YCB), but YCB-attached -0.034 +- 0.034 (seeds
+    # 60-99: -0.022 +- 0.029), so it stays off. Most of that loss is the paper's kappa
+    # rule, which took part of its exploration from DIS's noise on still segments, now
+    # exactly zero (docs/benchmarks.md). Above 0.7 of the crop changed (a camera that
+    # drifts between frames) the whole crop is solved.
     change_margin_px: int | None = None
     # Margin around the segments and clusters within which a nudge's object motion is
     # carried to the next frame, pixels. The segments of the next frame are these
