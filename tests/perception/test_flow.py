@@ -360,6 +360,8 @@ def test_the_changed_box_holds_what_moved_and_not_the_sensor_noise() -> None:
     assert changed_box(a, noisy, margin_px=10) is None
     assert changed_box(a, a.copy(), margin_px=10) is None
     assert changed_box(a, b, margin_px=1000) == (slice(0, H), slice(0, W))
+    with pytest.raises(ValueError, match="moving"):
+        changed_box(a, b[:-1], margin_px=10)
 
 
 def test_the_flow_is_solved_only_where_the_frames_changed() -> None:
