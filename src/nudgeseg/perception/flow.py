@@ -182,15 +182,12 @@ def estimate_where_changed(
     area = (rows.stop - rows.start) * (cols.stop - cols.start)
     if area > CHANGE_MAX_FRACTION * ch * cw:
         return estimate_crop(estimator, reference, moving, box), None
-    r0, c0 = crop[0].start or 0, crop[1].start or 0
-    whole = (
-        slice(r0 + rows.start, r0 + rows.stop),
-        slice(c0 + cols.start, c0 + cols.stop),
-    )
     in_window = getattr(estimator, "estimate_window", None)
     if in_window is not None:
         part = in_window(reference, moving, crop, window)
     else:
+        r0, c0 = crop[0].start or 0, crop[1].start or 0
+        whole = (slice(r0 + rows.start, r0 + rows.stop), slice(c0 + cols.start, c0 + cols.stop))
         part = estimate_crop(estimator, reference, moving, whole)
     flow[window] = part.flow
     rho[window] = part.uncertainty
@@ -490,8 +487,8 @@ class DISFlow(ImageFlowEstimator):
         )
 
     def estimate_window(self, reference: Frame, moving: Frame, box: Box, window: Box) -> FlowResult:
-        """Flow and rho of ``window`` (slices of the crop ``box``), as
-        :meth:`estimate_crop` would give them there, at a fraction of the cost.
+        """Flow and rho of ``window`` (slices of the crop ``box``), close to what
+        :meth:`estimate_crop` gives there on the whole crop, at a fraction of the cost.
 
         DIS on the window alone has a shallower pyramid and less context than on the
         crop, and loses motions of 15 px and more (YCB and Rocks tuning nudges: the mean
