@@ -484,6 +484,47 @@ def test_join_contact_joins_a_ragged_sliver_lying_along_its_object_but_not_a_nei
         MaskConfig(join_contact=0.0)
 
 
+def test_join_edge_joins_an_object_cut_where_the_image_shows_no_edge() -> None:
+    """An L-shaped object of one uniform grey on a textured table, cut into its two
+    arms: the union is too concave for the solidity rule, but the cut crosses no image
+    edge while both arms' rims lie on the table's edge, and the arms moved together in
+    two nudges, so join_edge_grad joins them. The same L made of two objects of
+    different greys (an edge along the cut) stays apart, as do the arms with evidence
+    of two bodies, seen moving together only once, or without the image."""
+    rng = np.random.default_rng(3)
+    table = rng.integers(0, 256, (H, W)).astype(np.uint8)
+    low, high = _box(40, 60, 20, 50), _box(10, 60, 50, 80)
+    cut = _labels(low, high)
+    one = table.copy()
+    one[low | high] = 120
+    two = one.copy()
+    two[high] = 170
+    together = MotionEvidence(history={1: (1, 0, 1), 2: (1, -1, 1)}, n_nudges=3)
+    solid = dataclasses.replace(CFG, join_solidity=0.85)
+    assert solidity(low | high) < 0.85
+    np.testing.assert_array_equal(join_convex(cut, together, config=solid, image=one), cut)
+    cfg = dataclasses.replace(solid, join_edge_grad=3.0)
+    joined = join_convex(cut, together, config=cfg, image=one)
+    assert joined.max() == 1
+    np.testing.assert_array_equal(joined == 1, low | high)
+    np.testing.assert_array_equal(join_convex(cut, together, config=cfg, image=two), cut)
+    np.testing.assert_array_equal(join_convex(cut, together, config=cfg), cut)
+    for kept in (
+        MotionEvidence(distinct={(1, 2)}, history=together.history, n_nudges=3),
+        MotionEvidence(history={1: (1, 0, 1), 2: (1, -1, -1)}, n_nudges=3),
+    ):
+        np.testing.assert_array_equal(join_convex(cut, kept, config=cfg, image=one), cut)
+    # the weaker rim's gradient bounds the cut's too: on a blank table nothing joins
+    blank = np.full((H, W), 120, np.uint8)
+    np.testing.assert_array_equal(join_convex(cut, together, config=cfg, image=blank), cut)
+    with pytest.raises(ValueError, match=r"image has shape \(10, 10\)"):
+        join_convex(cut, together, config=cfg, image=np.zeros((10, 10), np.uint8))
+    with pytest.raises(ValueError, match="join_edge_grad"):
+        MaskConfig(join_edge_grad=0.0)
+    with pytest.raises(ValueError, match="join_edge_together"):
+        MaskConfig(join_edge_together=-1)
+
+
 def test_neighbours_that_moved_differently_stay_apart_for_good() -> None:
     a, b = _box(20, 60, 20, 60), _box(20, 60, 60, 100)
     flow = np.zeros((H, W, 2), np.float32)

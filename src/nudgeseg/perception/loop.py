@@ -738,11 +738,13 @@ class _Run:
         return snap_to_edges(self.before.image, self._completed(), config=self.cfg.edge_snap)
 
     def _completed(self) -> NDArray[np.uint16]:
-        """The final hypothesis: touching segments with a convex union joined
+        """The final hypothesis: touching segments with a convex union (or, with
+        ``masks.join_edge_grad``, no image edge between them) joined
         (``masks.join_solidity``, masks.join_convex), then grown over the untextured
         parts next to its segments (complete.py); no growing without a pile (no table
         to measure texture on)."""
-        labels = join_convex(self.labels, self.evidence, config=self.cfg.masks)
+        image = self.before.image if self.before is not None else None
+        labels = join_convex(self.labels, self.evidence, config=self.cfg.masks, image=image)
         c = self.cfg.completion
         if not c.enabled or self.pile.shape != labels.shape or not labels.any():
             return labels

@@ -85,8 +85,15 @@ from scipy import ndimage
 from scipy.optimize import linear_sum_assignment
 
 from nudgeseg.perception.affine import MIN_SAMPLES, AffineMotion
-from nudgeseg.perception.checks import MIN_OBJECT_AREA_PX, check_flow, check_labels, check_mask
+from nudgeseg.perception.checks import (
+    MIN_OBJECT_AREA_PX,
+    check_flow,
+    check_image,
+    check_labels,
+    check_mask,
+)
 from nudgeseg.perception.morphology import (
+    Box,
     bounding_box,
     disk,
     holes,
@@ -201,6 +208,21 @@ class MaskConfig:
     # 0-59 had 7 pairs of two objects with a share >= 0.4; these two tests leave 2).
     join_contact: float | None = None
     join_contact_solidity: float = 0.8
+    # Also joined (None = off): a touching pair with that same lack of evidence whose
+    # shared boundary is no image edge: the median gradient of the final frame (Sobel of
+    # the image blurred by a Gaussian of JOIN_EDGE_SIGMA_PX, grey levels a pixel) over
+    # its contact pixels is below join_edge_grad and below join_edge_ratio times the
+    # weaker of the two segments' own rims. Dense flow fails on an object's untextured
+    # parts, and the clustering cuts the object there; two objects meet at an occluding
+    # edge, which the image shows. YCB tuning seeds 0-59, the final hypothesis' touching
+    # pairs that no nudge kept apart: of 77 pairs of one object 26 had a boundary under
+    # 3 grey levels a pixel and half the weaker rim, of 29 pairs of two objects 2
+    # (GrassMoss seeds 0-59, all textured: 1 and 0) (docs/issue10.md).
+    join_edge_grad: float | None = None
+    join_edge_ratio: float = 0.5
+    # ... and only a pair seen moving in the same nudge this many times: two objects of
+    # one grey meet at no edge either, but seldom move together in several nudges.
+    join_edge_together: int = 2
 
     def __post_init__(self) -> None:
         if not 0.0 < self.tau_h < 1.0:
@@ -213,6 +235,12 @@ class MaskConfig:
             raise ValueError(f"assumed_apart_weight must be >= 0, got {self.assumed_apart_weight}")
         if self.join_solidity is not None and not 0.0 < self.join_solidity <= 1.0:
             raise ValueError(f"join_solidity must be in (0, 1] or None, got {self.join_solidity}")
+        if self.join_edge_grad is not None and not self.join_edge_grad > 0.0:
+            raise ValueError(f"join_edge_grad must be > 0 or None, got {self.join_edge_grad}")
+        if not self.join_edge_ratio > 0.0:
+            raise ValueError(f"join_edge_ratio must be > 0, got {self.join_edge_ratio}")
+        if self.join_edge_together < 0:
+            raise ValueError(f"join_edge_together must be >= 0, got {self.join_edge_together}")
         if self.join_contact is not None and not 0.0 < self.join_contact <= 1.0:
             raise ValueError(f"join_contact must be in (0, 1] or None, got {self.join_contact}")
         if not 0.0 <= self.join_contact_solidity <= 1.0:
@@ -1488,11 +1516,34 @@ def rim_contact(a: NDArray[np.bool_], b: NDArray[np.bool_], *, reach_px: int) ->
     return float(np.count_nonzero(rim & near)) / max(float(np.count_nonzero(rim)), 1.0)
 
 
+#: Gaussian blur before the gradient of the ``join_edge_grad`` test, pixels.
+JOIN_EDGE_SIGMA_PX = 1.0
+
+
+def image_gradient(image: NDArray[np.uint8]) -> NDArray[np.float32]:
+    """Gradient magnitude of ``image`` ((H, W) uint8) blurred by a Gaussian of
+    :data:`JOIN_EDGE_SIGMA_PX`, grey levels a pixel (3 x 3 Sobel, divided by its 8)."""
+    img = check_image("image", image).astype(np.float32)
+    blurred = cv2.GaussianBlur(img, (0, 0), JOIN_EDGE_SIGMA_PX)
+    gx = cv2.Sobel(blurred, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(blurred, cv2.CV_32F, 0, 1, ksize=3)
+    return np.asarray(np.hypot(gx, gy) / np.float32(8.0), dtype=np.float32)
+
+
+def _rim_gradient(mask: NDArray[np.bool_], grad: NDArray[np.float32]) -> float:
+    """Median of ``grad`` over the rim of ``mask`` (its pixels with a neighbour outside
+    it, of 8; outside the array counts as outside)."""
+    kernel = np.ones((3, 3), np.uint8)
+    inner = cv2.erode(mask.view(np.uint8), kernel, borderType=cv2.BORDER_CONSTANT, borderValue=0)
+    return float(np.median(grad[mask & (inner == 0)]))
+
+
 def join_convex(
     labels: NDArray[np.uint16],
     evidence: MotionEvidence,
     *,
     config: MaskConfig = MaskConfig(),
+    image: NDArray[np.uint8] | None = None,
 ) -> NDArray[np.uint16]:
     """Join touching segments whose union is convex, unless the nudges kept them apart
     (an addition, for the final hypothesis; ``config.join_solidity`` None: ``labels``).
@@ -1509,13 +1560,23 @@ def join_convex(
     ``join_contact``, such a pair is also joined when the smaller segment lies along the
     other for at least that share of its rim (:func:`rim_contact`): a face or sliver
     cut off an object, whose ragged edge keeps the union's solidity under the bound.
-    Labels are those of ``evidence`` (the loop's hypothesis); the result is renumbered
-    1..K.
+    With ``join_edge_grad`` and the frame ``image`` the labels live in, such a pair is
+    also joined when their shared boundary is no image edge (the median gradient of
+    :func:`image_gradient` over the contact pixels below ``join_edge_grad`` and below
+    ``join_edge_ratio`` times the weaker rim's) and they moved in the same nudge at
+    least ``join_edge_together`` times: flow, and so the clustering, fails inside an
+    object's untextured parts, while two objects meet at an edge. Labels are
+    those of ``evidence`` (the loop's hypothesis); the result is renumbered 1..K.
     """
     labels = check_labels("labels", labels)
     th = config.join_solidity
     if th is None:
         return labels
+    grad = None
+    if config.join_edge_grad is not None and image is not None:
+        grad = image_gradient(image)
+        if grad.shape != labels.shape:
+            raise ValueError(f"image has shape {grad.shape}, the labels {labels.shape}")
     out = labels.copy()
     alive = {int(k) for k in labels_present(out) if k > 0}
     groups = {k: {k} for k in alive}
@@ -1542,9 +1603,32 @@ def join_convex(
                     return True
         return False
 
+    def nudges_together(a: int, b: int) -> int:
+        """The nudges in which a member of ``a`` and a member of ``b`` both moved."""
+        n = evidence.n_nudges
+        moved = []
+        for g in (groups[a], groups[b]):
+            m = np.zeros(n, bool)
+            for p in g:
+                h = np.asarray(evidence.history.get(p, ()), dtype=np.int64)[:n]
+                m[: h.size] |= h == 1
+            moved.append(m)
+        return int(np.count_nonzero(moved[0] & moved[1]))
+
+    def no_edge(a: int, b: int, touch: NDArray[np.float64], box: Box) -> bool:
+        """Whether the boundary ``touch`` of ``a`` and ``b`` (in the window ``box``) is
+        no image edge (``join_edge_grad``)."""
+        assert grad is not None and config.join_edge_grad is not None
+        shared = float(np.median(grad[touch[:, 1].astype(np.intp), touch[:, 0].astype(np.intp)]))
+        if shared >= config.join_edge_grad:
+            return False
+        box_grad, win = grad[box], out[box]
+        rim = min(_rim_gradient(win == a, box_grad), _rim_gradient(win == b, box_grad))
+        return shared < config.join_edge_ratio * rim
+
     while True:
         best: tuple[float, int, int] | None = None
-        for a, b in sorted(touching_pairs(out, reach_px=config.adjacency_px)):
+        for (a, b), touch in sorted(_contacts(out, config.adjacency_px).items()):
             if blocked(a, b):
                 continue
             box = bounding_box((out == a) | (out == b))
@@ -1559,6 +1643,10 @@ def join_convex(
                     and moved_together(a, b)
                     and rim_contact(win == a, win == b, reach_px=config.adjacency_px)
                     >= config.join_contact
+                )
+            if not ok and grad is not None:
+                ok = nudges_together(a, b) >= config.join_edge_together and no_edge(
+                    a, b, touch, box
                 )
             if ok and (best is None or su > best[0]):
                 best = (su, a, b)
