@@ -488,9 +488,10 @@ def test_join_edge_joins_an_object_cut_where_the_image_shows_no_edge() -> None:
     """An L-shaped object of one uniform grey on a textured table, cut into its two
     arms: the union is too concave for the solidity rule, but the cut crosses no image
     edge while both arms' rims lie on the table's edge, and the arms moved together in
-    two nudges, so join_edge_grad joins them. The same L made of two objects of
-    different greys (an edge along the cut) stays apart, as do the arms with evidence
-    of two bodies, seen moving together only once, or without the image."""
+    a nudge, so join_edge_grad joins them. The same L made of two objects of different
+    greys (an edge along the cut) stays apart, as do the arms with evidence of two
+    bodies, never seen moving together, seen together less often than
+    join_edge_together asks, or without the image."""
     rng = np.random.default_rng(3)
     table = rng.integers(0, 256, (H, W)).astype(np.uint8)
     low, high = _box(40, 60, 20, 50), _box(10, 60, 50, 80)
@@ -500,7 +501,7 @@ def test_join_edge_joins_an_object_cut_where_the_image_shows_no_edge() -> None:
     two = one.copy()
     two[high] = 170
     together = MotionEvidence(history={1: (1, 0, 1), 2: (1, -1, 1)}, n_nudges=3)
-    solid = dataclasses.replace(CFG, join_solidity=0.85)
+    solid = dataclasses.replace(CFG, join_solidity=0.85, join_edge_grad=None)
     assert solidity(low | high) < 0.85
     np.testing.assert_array_equal(join_convex(cut, together, config=solid, image=one), cut)
     cfg = dataclasses.replace(solid, join_edge_grad=3.0)
@@ -511,9 +512,11 @@ def test_join_edge_joins_an_object_cut_where_the_image_shows_no_edge() -> None:
     np.testing.assert_array_equal(join_convex(cut, together, config=cfg), cut)
     for kept in (
         MotionEvidence(distinct={(1, 2)}, history=together.history, n_nudges=3),
-        MotionEvidence(history={1: (1, 0, 1), 2: (1, -1, -1)}, n_nudges=3),
+        MotionEvidence(history={1: (1, 0, 1), 2: (-1, -1, -1)}, n_nudges=3),
     ):
         np.testing.assert_array_equal(join_convex(cut, kept, config=cfg, image=one), cut)
+    twice = dataclasses.replace(cfg, join_edge_together=3)
+    np.testing.assert_array_equal(join_convex(cut, together, config=twice, image=one), cut)
     # the weaker rim's gradient bounds the cut's too: on a blank table nothing joins
     blank = np.full((H, W), 120, np.uint8)
     np.testing.assert_array_equal(join_convex(cut, together, config=cfg, image=blank), cut)

@@ -470,6 +470,13 @@ ADDITIONS: dict[str, Addition] = _additions(
         "touching final segments whose union is convex, never seen apart, are joined",
     ),
     Addition(
+        "join-edge",
+        "Algorithm 1",
+        "masks.join_edge_grad",
+        None,
+        "touching final segments with no image edge between them, never seen apart, joined",
+    ),
+    Addition(
         "complete-untextured",
         "Algorithm 1",
         "completion.enabled",

@@ -212,17 +212,20 @@ class MaskConfig:
     # shared boundary is no image edge: the median gradient of the final frame (Sobel of
     # the image blurred by a Gaussian of JOIN_EDGE_SIGMA_PX, grey levels a pixel) over
     # its contact pixels is below join_edge_grad and below join_edge_ratio times the
-    # weaker of the two segments' own rims. Dense flow fails on an object's untextured
-    # parts, and the clustering cuts the object there; two objects meet at an occluding
-    # edge, which the image shows. YCB tuning seeds 0-59, the final hypothesis' touching
-    # pairs that no nudge kept apart: of 77 pairs of one object 26 had a boundary under
-    # 3 grey levels a pixel and half the weaker rim, of 29 pairs of two objects 2
-    # (GrassMoss seeds 0-59, all textured: 1 and 0) (docs/issue10.md).
-    join_edge_grad: float | None = None
-    join_edge_ratio: float = 0.5
-    # ... and only a pair seen moving in the same nudge this many times: two objects of
-    # one grey meet at no edge either, but seldom move together in several nudges.
-    join_edge_together: int = 2
+    # weaker of the two segments' own rims, and the two were seen moving in the same
+    # nudge at least join_edge_together times. Dense flow fails on an object's
+    # untextured parts, and the clustering cuts the object there; two objects meet at
+    # an occluding edge, which the image shows (two objects of one grey that never
+    # moved together are what the last test keeps apart). YCB tuning seeds 0-59, the
+    # final hypothesis' touching pairs that no nudge kept apart: of 77 pairs of one
+    # object 31 had a boundary under 3 grey levels a pixel and 0.7 of the weaker rim, of
+    # 29 pairs of two objects 2 (GrassMoss seeds 0-59, all textured: 1 and 0). The same
+    # trajectories, so exact pairs: IoU YCB +0.009 (seeds 0-59) and +0.003 (60-99),
+    # YCB-attached +0.003, ycb-more 0.000, GrassMoss 0.000, Rocks -0.002 (one trial: two
+    # rocks with a faint crevice between them) on seeds 60-99 (docs/issue10.md).
+    join_edge_grad: float | None = 3.0
+    join_edge_ratio: float = 0.7
+    join_edge_together: int = 1
 
     def __post_init__(self) -> None:
         if not 0.0 < self.tau_h < 1.0:
