@@ -158,7 +158,7 @@ class Block:
 #: Tables I-III (they compare our learned flows with DIS, docs/flow.md; pwc costs 3-10x
 #: a DIS trial on a CPU); ``--methods learned-flow,pwc-flow`` runs them on the same
 #: trials. The
-#: ``without-*`` ablations (one addition beyond the paper off each, 25 now) are more NudgeSeg
+#: ``without-*`` ablations (one addition beyond the paper off each) are 25 more NudgeSeg
 #: runs per trial; ``benchmarks/bench_additions.py`` runs them.
 NOT_IN_TABLES: tuple[str, ...] = ("learned-flow", "learned-rho", "pwc-flow", *ADDITION_METHODS)
 
