@@ -218,7 +218,7 @@ class MaskConfig:
     # an occluding edge, which the image shows (two objects of one grey that never
     # moved together are what the last test keeps apart). YCB tuning seeds 0-59, the
     # final hypothesis' touching pairs that no nudge kept apart: of 77 pairs of one
-    # object 31 had a boundary under 3 grey levels a pixel and 0.7 of the weaker rim, of
+    # object 30 had a boundary under 3 grey levels a pixel and 0.7 of the weaker rim, of
     # 29 pairs of two objects 2 (GrassMoss seeds 0-59, all textured: 1 and 0). The same
     # trajectories, so exact pairs: IoU YCB +0.009 (seeds 0-59) and +0.003 (60-99),
     # YCB-attached +0.003, ycb-more 0.000, GrassMoss 0.000, Rocks -0.002 (one trial: two
