@@ -1581,58 +1581,11 @@ def join_convex(
         if grad.shape != labels.shape:
             raise ValueError(f"image has shape {grad.shape}, the labels {labels.shape}")
     out = labels.copy()
-    alive = {int(k) for k in labels_present(out) if k > 0}
-    groups = {k: {k} for k in alive}
-
-    def blocked(a: int, b: int) -> bool:
-        for p in groups[a]:
-            for q in groups[b]:
-                key = (min(p, q), max(p, q))
-                if (
-                    key in evidence.distinct
-                    or evidence.apart.get(key, 0.0) >= config.join_max_apart
-                ):
-                    return True
-                hp, hq = evidence.history.get(p, ()), evidence.history.get(q, ())
-                if any({x, y} == {0, 1} for x, y in zip(hp, hq, strict=False)):
-                    return True
-        return False
-
-    def moved_together(a: int, b: int) -> bool:
-        for p in groups[a]:
-            for q in groups[b]:
-                hp, hq = evidence.history.get(p, ()), evidence.history.get(q, ())
-                if any(x == 1 and y == 1 for x, y in zip(hp, hq, strict=False)):
-                    return True
-        return False
-
-    def nudges_together(a: int, b: int) -> int:
-        """The nudges in which a member of ``a`` and a member of ``b`` both moved."""
-        n = evidence.n_nudges
-        moved = []
-        for g in (groups[a], groups[b]):
-            m = np.zeros(n, bool)
-            for p in g:
-                h = np.asarray(evidence.history.get(p, ()), dtype=np.int64)[:n]
-                m[: h.size] |= h == 1
-            moved.append(m)
-        return int(np.count_nonzero(moved[0] & moved[1]))
-
-    def no_edge(a: int, b: int, touch: NDArray[np.float64], box: Box) -> bool:
-        """Whether the boundary ``touch`` of ``a`` and ``b`` (in the window ``box``) is
-        no image edge (``join_edge_grad``)."""
-        assert grad is not None and config.join_edge_grad is not None
-        shared = float(np.median(grad[touch[:, 1].astype(np.intp), touch[:, 0].astype(np.intp)]))
-        if shared >= config.join_edge_grad:
-            return False
-        box_grad, win = grad[box], out[box]
-        rim = min(_rim_gradient(win == a, box_grad), _rim_gradient(win == b, box_grad))
-        return shared < config.join_edge_ratio * rim
-
+    groups = _JoinGroups(out, evidence, config)
     while True:
         best: tuple[float, int, int] | None = None
         for (a, b), touch in sorted(_contacts(out, config.adjacency_px).items()):
-            if blocked(a, b):
+            if groups.blocked(a, b):
                 continue
             box = bounding_box((out == a) | (out == b))
             assert box is not None
@@ -1643,13 +1596,13 @@ def join_convex(
             if not ok and config.join_contact is not None:
                 ok = (
                     su >= config.join_contact_solidity
-                    and moved_together(a, b)
+                    and groups.together(a, b) >= 1
                     and rim_contact(win == a, win == b, reach_px=config.adjacency_px)
                     >= config.join_contact
                 )
             if not ok and grad is not None:
-                ok = nudges_together(a, b) >= config.join_edge_together and no_edge(
-                    a, b, touch, box
+                ok = groups.together(a, b) >= config.join_edge_together and _no_edge(
+                    grad, box, win == a, win == b, touch, config
                 )
             if ok and (best is None or su > best[0]):
                 best = (su, a, b)
@@ -1657,7 +1610,65 @@ def join_convex(
             return relabel_sequential(out)
         _, a, b = best
         out[out == b] = a
-        groups[a] |= groups.pop(b)
+        groups.join(a, b)
+
+
+class _JoinGroups:
+    """The segments :func:`join_convex` has joined so far, each a group of the loop's
+    labels, and what the evidence says of two groups."""
+
+    def __init__(self, labels: NDArray[np.uint16], evidence: MotionEvidence, config: MaskConfig):
+        self.members = {int(k): {int(k)} for k in labels_present(labels) if k > 0}
+        self.evidence, self.config = evidence, config
+
+    def join(self, a: int, b: int) -> None:
+        """Group ``b`` becomes part of group ``a``."""
+        self.members[a] |= self.members.pop(b)
+
+    def blocked(self, a: int, b: int) -> bool:
+        """Whether some member pair has strong evidence of two bodies or at least
+        ``join_max_apart`` of weak evidence."""
+        ev = self.evidence
+        for p in self.members[a]:
+            for q in self.members[b]:
+                key = (min(p, q), max(p, q))
+                if key in ev.distinct or ev.apart.get(key, 0.0) >= self.config.join_max_apart:
+                    return True
+                hp, hq = ev.history.get(p, ()), ev.history.get(q, ())
+                if any({x, y} == {0, 1} for x, y in zip(hp, hq, strict=False)):
+                    return True
+        return False
+
+    def together(self, a: int, b: int) -> int:
+        """The nudges in which a member of ``a`` and a member of ``b`` both moved."""
+        n = self.evidence.n_nudges
+        moved = []
+        for group in (self.members[a], self.members[b]):
+            m = np.zeros(n, bool)
+            for p in group:
+                h = np.asarray(self.evidence.history.get(p, ()), dtype=np.int64)[:n]
+                m[: h.size] |= h == 1
+            moved.append(m)
+        return int(np.count_nonzero(moved[0] & moved[1]))
+
+
+def _no_edge(
+    grad: NDArray[np.float32],
+    box: Box,
+    a: NDArray[np.bool_],
+    b: NDArray[np.bool_],
+    touch: NDArray[np.float64],
+    config: MaskConfig,
+) -> bool:
+    """Whether the boundary of two segments is no image edge (``join_edge_grad``):
+    ``grad`` is :func:`image_gradient` of the whole frame, ``a`` and ``b`` the segments'
+    masks in its window ``box``, ``touch`` their (u, v) contact pixels in the frame."""
+    assert config.join_edge_grad is not None
+    shared = float(np.median(grad[touch[:, 1].astype(np.intp), touch[:, 0].astype(np.intp)]))
+    if shared >= config.join_edge_grad:
+        return False
+    rim = min(_rim_gradient(a, grad[box]), _rim_gradient(b, grad[box]))
+    return shared < config.join_edge_ratio * rim
 
 
 def regularize(
