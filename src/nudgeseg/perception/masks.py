@@ -1501,19 +1501,24 @@ def solidity(mask: NDArray[np.bool_]) -> float:
     return float(vs.size / max(cv2.contourArea(hull) + 0.5 * cv2.arcLength(hull, True), 1.0))
 
 
-def rim_contact(a: NDArray[np.bool_], b: NDArray[np.bool_], *, reach_px: int) -> float:
-    """The share of the smaller mask's rim (its pixels with a neighbour outside it, of
-    8) that lies within ``reach_px`` of the other mask; 0 for an empty mask."""
-    small, big = (a, b) if np.count_nonzero(a) <= np.count_nonzero(b) else (b, a)
-    # Outside the array counts as outside the mask: a mask cut by the array's edge
-    # (the callers pass a bounding box) has its rim there too.
+def _rim(mask: NDArray[np.bool_]) -> NDArray[np.bool_]:
+    """The pixels of ``mask`` with a neighbour outside it, of 8. Outside the array counts
+    as outside the mask: a mask cut by the array's edge (the callers pass a bounding box)
+    has its rim there too."""
     inner = cv2.erode(
-        small.view(np.uint8),
+        mask.view(np.uint8),
         np.ones((3, 3), np.uint8),
         borderType=cv2.BORDER_CONSTANT,
         borderValue=0,
     )
-    rim = small & (inner == 0)
+    return mask & (inner == 0)
+
+
+def rim_contact(a: NDArray[np.bool_], b: NDArray[np.bool_], *, reach_px: int) -> float:
+    """The share of the smaller mask's rim (:func:`_rim`) that lies within ``reach_px``
+    of the other mask; 0 for an empty mask."""
+    small, big = (a, b) if np.count_nonzero(a) <= np.count_nonzero(b) else (b, a)
+    rim = _rim(small)
     size = 2 * reach_px + 1
     near = cv2.dilate(big.view(np.uint8), np.ones((size, size), np.uint8)) > 0
     return float(np.count_nonzero(rim & near)) / max(float(np.count_nonzero(rim)), 1.0)
@@ -1534,11 +1539,8 @@ def image_gradient(image: NDArray[np.uint8]) -> NDArray[np.float32]:
 
 
 def _rim_gradient(mask: NDArray[np.bool_], grad: NDArray[np.float32]) -> float:
-    """Median of ``grad`` over the rim of ``mask`` (its pixels with a neighbour outside
-    it, of 8; outside the array counts as outside)."""
-    kernel = np.ones((3, 3), np.uint8)
-    inner = cv2.erode(mask.view(np.uint8), kernel, borderType=cv2.BORDER_CONSTANT, borderValue=0)
-    return float(np.median(grad[mask & (inner == 0)]))
+    """Median of ``grad`` over the rim of ``mask`` (:func:`_rim`)."""
+    return float(np.median(grad[_rim(mask)]))
 
 
 def join_convex(
